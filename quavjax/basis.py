@@ -1,0 +1,69 @@
+"""Gaussian RBF basis (2.6): varpi_i(chi) = exp(-||chi - iota_i||^2 / (2 w^2)), chi in R^6.
+
+The basis is a small pytree (centres (P, 6), width ()); its size P is static through the
+array shape. S = ||varpi||^2 = sum_i exp(-||chi - iota_i||^2 / w^2) is what the scalar
+law needs, computed as one (P,) exp of an expanded square (no (P, 6) temporary).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class Basis(NamedTuple):
+    centres: jnp.ndarray  # (P, 6)
+    width: jnp.ndarray  # ()
+
+    @property
+    def size(self) -> int:
+        return int(self.centres.shape[0])
+
+
+def paper_basis(count: int = 16, low: float = -9.0, high: float = 9.0, width: float = 1.0) -> Basis:
+    """The paper's centres [choice]: iota_i = c_i * ones(6), c_i evenly spaced in [low, high]."""
+    if count < 1:
+        raise ValueError(f"basis.count must be >= 1, got {count}")
+    if not width > 0:
+        raise ValueError(f"basis.width must be > 0, got {width}")
+    c = np.linspace(low, high, count) if count > 1 else np.array([(low + high) / 2])
+    centres = np.repeat(c[:, None], 6, axis=1)
+    return Basis(jnp.asarray(centres, dtype=jnp.result_type(float)), jnp.asarray(width, jnp.result_type(float)))
+
+
+def grid_basis(per_axis: int = 2, low: float = -9.0, high: float = 9.0, width: float = 1.0) -> Basis:
+    """A full tensor grid: per_axis points on each of the 6 input axes (per_axis**6 centres)."""
+    if per_axis < 1:
+        raise ValueError(f"basis.per_axis must be >= 1, got {per_axis}")
+    if not width > 0:
+        raise ValueError(f"basis.width must be > 0, got {width}")
+    axis = np.linspace(low, high, per_axis) if per_axis > 1 else np.array([(low + high) / 2])
+    mesh = np.stack(np.meshgrid(*([axis] * 6), indexing="ij"), axis=-1).reshape(-1, 6)
+    return Basis(jnp.asarray(mesh, dtype=jnp.result_type(float)), jnp.asarray(width, jnp.result_type(float)))
+
+
+def make_basis(kind: str = "diagonal", **kw) -> Basis:
+    if kind == "diagonal":
+        return paper_basis(**kw)
+    if kind == "grid":
+        return grid_basis(**kw)
+    raise ValueError(f"basis.kind must be 'diagonal' or 'grid', got {kind!r}")
+
+
+def _sq_dist(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
+    """||chi - iota_i||^2 for every centre, (P,), as ||chi||^2 - 2 iota_i.chi + ||iota_i||^2."""
+    c = basis.centres
+    d2 = jnp.dot(chi, chi) - 2.0 * (c @ chi) + jnp.sum(c * c, axis=-1)
+    return jnp.maximum(d2, 0.0)
+
+
+def features(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
+    """varpi(chi), (P,)   (2.6)"""
+    return jnp.exp(-_sq_dist(basis, chi) / (2.0 * basis.width**2))
+
+
+def sq_norm(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
+    """S = ||varpi(chi)||^2 = sum_i exp(-||chi - iota_i||^2 / w^2), ()"""
+    return jnp.sum(jnp.exp(-_sq_dist(basis, chi) / basis.width**2))

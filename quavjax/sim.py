@@ -1,0 +1,185 @@
+"""The closed loop: vector field, derived signals, and ``simulate`` (one run, decimated trace).
+
+Static (compile-time): dt, step count, save_every, model, law, basis size.
+Traced: every leaf of Params, the reference's numbers, the basis centres and width, psi_star.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from . import basis as rbf
+from . import controller, plant, theory
+from .integrate import make_step
+from .params import Params
+from .reference import make_reference
+
+
+class State(NamedTuple):
+    """Closed-loop state: 7 numbers for the scalar law (3 + 3 + 1), 6 + 3P for the matrix law."""
+
+    p: jnp.ndarray  # (3,)
+    v: jnp.ndarray  # (3,)
+    adapt: jnp.ndarray  # () psi_hat, or (P, 3) W_hat
+
+
+class Signals(NamedTuple):
+    """Everything derived from one state at one time."""
+
+    e1: jnp.ndarray  # (3,)
+    e2: jnp.ndarray  # (3,)
+    chi: jnp.ndarray  # (6,)
+    U: jnp.ndarray  # (3,) requested intermediary control (3.14)
+    accel_in: jnp.ndarray  # (3,) realised R e3 u_p / m
+    thrust: jnp.ndarray  # () u_p
+    attitude: jnp.ndarray  # (3,) [phi, theta, psi]
+    S: jnp.ndarray  # () ||varpi||^2
+    nn_term: jnp.ndarray  # () gamma psi_hat S (scalar law) or ||W^T varpi|| (matrix law)
+    adapt_norm: jnp.ndarray  # () psi_hat or ||W_hat||_F
+    L2: jnp.ndarray  # () Lyapunov function (3.22)
+
+
+class Setup(NamedTuple):
+    """The traced arguments of one closed loop besides Params."""
+
+    reference: Any
+    basis: rbf.Basis
+    psi_star: jnp.ndarray  # () psi* used in L2 (0 = the Psi = 0 choice)
+
+
+def initial_state(params: Params, basis: rbf.Basis, law: str) -> State:
+    return State(params.p0, params.v0, controller.init_state(law, params, basis))
+
+
+def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, law: str):
+    """(Signals, dy/dt) at time t: one place for the closed-loop equations."""
+    err = controller.errors(y.p, y.v, setup.reference(t), params)
+    U, dadapt, S, nn = controller.control(law, params, setup.basis, err, y.adapt)
+    a_in, up, att = plant.realised_input(model, U, params)
+    dv = plant.accel(y.v, a_in, params)
+    if law == "scalar":
+        adapt_err_sq = (y.adapt - setup.psi_star) ** 2
+    else:
+        adapt_err_sq = jnp.sum(y.adapt * y.adapt) / params.Gamma
+    L2 = theory.lyapunov(err.e1, err.e2, adapt_err_sq)
+    sig = Signals(err.e1, err.e2, err.chi, U, a_in, up, att, S, nn, controller.adapt_size(law, y.adapt), L2)
+    return sig, State(y.v, dv, dadapt)
+
+
+def vector_field(params: Params, setup: Setup, *, model: str, law: str):
+    """f(t, y) of the closed loop, for the integrators."""
+
+    def f(t, y):
+        return signals_and_rate(t, y, params, setup, model=model, law=law)[1]
+
+    return f
+
+
+class Trajectory(NamedTuple):
+    """A decimated run: T = n_steps // save_every + 1 samples, t[0] = 0."""
+
+    t: jnp.ndarray  # (T,)
+    p: jnp.ndarray  # (T, 3)
+    v: jnp.ndarray  # (T, 3)
+    e1: jnp.ndarray  # (T, 3)
+    e2: jnp.ndarray  # (T, 3)
+    U: jnp.ndarray  # (T, 3)
+    accel_in: jnp.ndarray  # (T, 3)
+    thrust: jnp.ndarray  # (T,)
+    attitude: jnp.ndarray  # (T, 3)
+    psi_hat: Optional[jnp.ndarray]  # (T,) scalar law, else None
+    W: Optional[jnp.ndarray]  # (T, P, 3) matrix law, else None
+    adapt_norm: jnp.ndarray  # (T,) psi_hat or ||W_hat||_F
+    S: jnp.ndarray  # (T,)
+    nn_term: jnp.ndarray  # (T,)
+    L2: jnp.ndarray  # (T,)
+
+
+def steps_for(t_final: float, dt: float) -> int:
+    """The step count for a horizon; t_final must be a whole number of steps (to 1e-9)."""
+    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
+    if not (isinstance(t_final, (int, float)) and math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"t_final must be a finite number > 0, got {t_final!r}")
+    n = round(t_final / dt)
+    if n < 1 or abs(n * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ValueError(f"t_final={t_final} is not a whole number of steps of dt={dt}")
+    return int(n)
+
+
+def check_choice(name, value, allowed):
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+
+
+def make_setup(reference=None, basis=None, psi_star=0.0) -> Setup:
+    ref = make_reference(reference)
+    basis = rbf.paper_basis() if basis is None else basis
+    return Setup(ref, basis, jnp.asarray(psi_star, dtype=jnp.result_type(float)))
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_save", "save_every", "model", "law", "compensated"))
+def _simulate(params, setup, *, dt, n_save, save_every, model, law, compensated):
+    f = vector_field(params, setup, model=model, law=law)
+    step = make_step(f, dt, compensated=compensated)
+    y0 = initial_state(params, setup.basis, law)
+
+    def inner(carry, _):
+        return step(*carry), None
+
+    def outer(carry, _):
+        carry, _ = jax.lax.scan(inner, carry, None, length=save_every)
+        return carry, carry[1]
+
+    carry0 = (jnp.asarray(0, jnp.int32), y0, jax.tree.map(jnp.zeros_like, y0))
+    _, ys = jax.lax.scan(outer, carry0, None, length=n_save)
+    ys = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys)
+    dtype = params.kappa1.dtype
+    t = jnp.arange(n_save + 1, dtype=dtype) * (save_every * dt)
+    sig = jax.vmap(lambda ti, yi: signals_and_rate(ti, yi, params, setup, model=model, law=law)[0])(t, ys)
+    scalar = law == "scalar"
+    return Trajectory(
+        t=t, p=ys.p, v=ys.v, e1=sig.e1, e2=sig.e2, U=sig.U, accel_in=sig.accel_in,
+        thrust=sig.thrust, attitude=sig.attitude,
+        psi_hat=ys.adapt if scalar else None, W=None if scalar else ys.adapt,
+        adapt_norm=sig.adapt_norm, S=sig.S, nn_term=sig.nn_term, L2=sig.L2,
+    )
+
+
+def simulate(
+    params: Params,
+    *,
+    t_final: float = 20.0,
+    dt: float = 1e-3,
+    save_every: int = 10,
+    model: str = "intermediary",
+    law: str = "scalar",
+    reference=None,
+    basis: Optional[rbf.Basis] = None,
+    psi_star=0.0,
+    compensated: bool = False,
+) -> Trajectory:
+    """One closed-loop run by fixed-step RK4; returns the trace every `save_every` steps.
+
+    reference: None (the paper's helix), a dict such as {"kind": "hover", "point": [1, -1, 2]}
+    (kinds: helix, hover, step, figure8; see quavjax.reference), or a reference object.
+    basis: a quavjax.basis.Basis (default: the paper's 16 diagonal centres, width 1).
+    psi_star: the psi* used in L2 (default 0, the Psi = 0 choice of Theorem 1).
+    compensated: Kahan-compensated state update (useful in float32 with small dt).
+    Float dtype: float32, or float64 when jax_enable_x64 is on.
+    """
+    check_choice("model", model, plant.MODELS)
+    check_choice("law", law, controller.LAWS)
+    n_steps = steps_for(t_final, dt)
+    if not (isinstance(save_every, int) and save_every >= 1 and n_steps % save_every == 0):
+        raise ValueError(f"save_every must be an int >= 1 dividing the step count {n_steps}, got {save_every!r}")
+    return _simulate(
+        params.as_arrays(), make_setup(reference, basis, psi_star),
+        dt=float(dt), n_save=n_steps // save_every, save_every=save_every,
+        model=model, law=law, compensated=bool(compensated),
+    )
