@@ -30,16 +30,10 @@ def rk4_step(f, t, y, dt):
 
 def kahan_add(y, comp, dy):
     """y + dy with Kahan compensation; returns (new y, new compensation)."""
-
-    def one(yi, ci, di):
-        d = di - ci
-        s = yi + d
-        return s, (s - yi) - d
-
-    pairs = jax.tree.map(one, y, comp, dy)
-    ys = jax.tree.map(lambda p: p[0], pairs, is_leaf=lambda x: isinstance(x, tuple))
-    cs = jax.tree.map(lambda p: p[1], pairs, is_leaf=lambda x: isinstance(x, tuple))
-    return ys, cs
+    d = jax.tree.map(jnp.subtract, dy, comp)
+    s = jax.tree.map(jnp.add, y, d)
+    new_comp = jax.tree.map(lambda si, yi, di: (si - yi) - di, s, y, d)
+    return s, new_comp
 
 
 def make_step(f, dt, *, compensated=False):

@@ -26,6 +26,7 @@ class State(NamedTuple):
     p: jnp.ndarray  # (3,)
     v: jnp.ndarray  # (3,)
     adapt: jnp.ndarray  # () psi_hat, or (P, 3) W_hat
+    inner: Any = ()  # extra plant states of richer models (the `full` model's attitude loop)
 
 
 class Signals(NamedTuple):
@@ -68,7 +69,7 @@ def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, l
         adapt_err_sq = jnp.sum(y.adapt * y.adapt) / params.Gamma
     L2 = theory.lyapunov(err.e1, err.e2, adapt_err_sq)
     sig = Signals(err.e1, err.e2, err.chi, U, a_in, up, att, S, nn, controller.adapt_size(law, y.adapt), L2)
-    return sig, State(y.v, dv, dadapt)
+    return sig, State(y.v, dv, dadapt, jax.tree.map(jnp.zeros_like, y.inner))
 
 
 def vector_field(params: Params, setup: Setup, *, model: str, law: str):
