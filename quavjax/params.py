@@ -14,7 +14,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-VECTOR_FIELDS = ("K", "p0", "v0", "wind")
+VECTOR_FIELDS = (
+    "K", "p0", "v0", "wind",
+    "inertia", "gust_std", "noise_p", "noise_v", "noise_att", "noise_rate",  # full model, disturbance.py
+)
 
 
 @jax.tree_util.register_dataclass
@@ -27,7 +30,30 @@ class Params:
     psi0: psi_hat(0). yaw: commanded yaw psi [rad] for (4.1).
     Gamma, sigma: the comparison weight-matrix law's gains.
     thrust_max [N], tilt_max [rad]: limits of the ideal_attitude model (inf = none).
+    uz_min [m/s^2]: ideal_attitude only: the vertical demand Uz is raised to at least uz_min
+      before (4.1) (-inf = (4.1) as printed, whose arctan flips theta's branch when Uz < 0).
     wind (3,): constant external acceleration disturbance [m/s^2] added to (2.3).
+
+    The `full` model (quavjax/full.py; EQUATIONS Appendix (5.1)-(5.8) and (2.4)); no effect on
+    the other models:
+    inertia (3,): diag(Ix, Iy, Iz) [kg m^2]. rotor_b [N s^2], rotor_d [N m s^2], arm l [m]:
+      rotor mixing (2.4). omega_max [rad/s]: rotor-speed limit (inf = none).
+      motor_tau [s]: first-order motor lag on the rotor speeds (0 = none; else >= dt).
+    kappa3, kappa4, gamma_a, beta_a, psi_a0: attitude-loop gains (5.5)-(5.8) and psi_hat_a(0)
+      [choice: 100, 100 = 5-8x the position loop's kappa1, kappa2; gamma_a, beta_a, psi_a0 =
+      the paper's position-loop 3, 2, 0.6].
+    cmd_omega [rad/s], cmd_zeta: second-order command filter on (5.3) that gives eta_re and
+      its first two derivatives [choice: 200 rad/s, 1.0 (critically damped)].
+    Disturbances and sensing (quavjax/disturbance.py; all zero = off, the default):
+    gust_std (3,): RMS gust acceleration per axis [m/s^2]; gust_omega [rad/s]: corner of the
+      first-order (Dryden-type) spectrum the gust frequencies are drawn from.
+    noise_p (3,) [m], noise_v (3,) [m/s]: measurement-noise std on p, v (what the position
+      controller reads); noise_att (3,) [rad], noise_rate (3,) [rad/s]: on the attitude and
+      body rates the full model's attitude controller reads. noise_period [s]: sensor sample
+      period (samples linearly interpolated in time).
+    delay [s]: latency of the p, v measurements (second-order Pade; 0 = none, else >= 2 dt).
+    dist_seed: the integer-valued seed of the run's gusts and noise (a float leaf so that
+      grad / as_arrays work over Params; exact below 2**24 in float32).
     """
 
     kappa1: Any = 18.0
@@ -45,7 +71,32 @@ class Params:
     sigma: Any = 2.0
     thrust_max: Any = math.inf
     tilt_max: Any = math.inf
+    uz_min: Any = -math.inf
     wind: Any = (0.0, 0.0, 0.0)
+    # full model (quavjax/full.py)
+    inertia: Any = (4.85e-3, 4.85e-3, 8.81e-3)
+    rotor_b: Any = 2.98e-6
+    rotor_d: Any = 1.14e-7
+    arm: Any = 0.225
+    omega_max: Any = math.inf
+    motor_tau: Any = 0.0
+    kappa3: Any = 100.0
+    kappa4: Any = 100.0
+    gamma_a: Any = 3.0
+    beta_a: Any = 2.0
+    psi_a0: Any = 0.6
+    cmd_omega: Any = 200.0
+    cmd_zeta: Any = 1.0
+    # disturbances and sensing (quavjax/disturbance.py); zeros = off
+    gust_std: Any = (0.0, 0.0, 0.0)
+    gust_omega: Any = 1.0
+    noise_p: Any = (0.0, 0.0, 0.0)
+    noise_v: Any = (0.0, 0.0, 0.0)
+    noise_att: Any = (0.0, 0.0, 0.0)
+    noise_rate: Any = (0.0, 0.0, 0.0)
+    noise_period: Any = 0.01
+    delay: Any = 0.0
+    dist_seed: Any = 0.0
 
     def replace(self, **changes) -> "Params":
         """A copy with the given fields changed (unknown names raise TypeError)."""

@@ -40,7 +40,8 @@ def body_z(att: jnp.ndarray) -> jnp.ndarray:
 
 
 def _safe_norm(x):
-    return jnp.sqrt(jnp.maximum(jnp.sum(x * x), _TINY))
+    # the (3,) sum written out: one fusion under vmap
+    return jnp.sqrt(jnp.maximum(x[0] * x[0] + x[1] * x[1] + x[2] * x[2], _TINY))
 
 
 def thrust(U: jnp.ndarray, m) -> jnp.ndarray:
@@ -64,11 +65,12 @@ def attitude_from_U(U: jnp.ndarray, yaw) -> jnp.ndarray:
 
 def realised_input(model: str, U: jnp.ndarray, params):
     """What the plant actually receives for a requested U: (accel (3,), thrust (), attitude (3,))."""
-    att = attitude_from_U(U, params.yaw)
-    up = thrust(U, params.m)
     if model == "intermediary":
-        return U, up, att
+        return U, thrust(U, params.m), attitude_from_U(U, params.yaw)
     if model == "ideal_attitude":
+        U = U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
+        att = attitude_from_U(U, params.yaw)
+        up = thrust(U, params.m)
         up = jnp.minimum(up, params.thrust_max)
         lim = params.tilt_max
         att = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])

@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 
 from . import basis as rbf
-from . import controller, plant, theory
+from . import controller, full, plant, theory
+from . import disturbance as dist_mod
 from .integrate import make_step
 from .params import Params
 from .reference import make_reference
@@ -26,7 +27,14 @@ class State(NamedTuple):
     p: jnp.ndarray  # (3,)
     v: jnp.ndarray  # (3,)
     adapt: jnp.ndarray  # () psi_hat, or (P, 3) W_hat
-    inner: Any = ()  # extra plant states of richer models (the `full` model's attitude loop)
+    inner: Any = ()  # () or Inner: extra states of the `full` model and the sensor delay
+
+
+class Inner(NamedTuple):
+    """State.inner when the model or the sensing needs extra states (else State.inner = ())."""
+
+    plant: Any = ()  # full.FullState for the `full` model
+    sensor: Any = ()  # disturbance.Sensor when a measurement delay is compiled in
 
 
 class Signals(NamedTuple):
@@ -51,25 +59,57 @@ class Setup(NamedTuple):
     reference: Any
     basis: rbf.Basis
     psi_star: jnp.ndarray  # () psi* used in L2 (0 = the Psi = 0 choice)
+    disturbance: Any = None  # None (off) or a static disturbance.Spec (no leaves)
 
 
-def initial_state(params: Params, basis: rbf.Basis, law: str) -> State:
-    return State(params.p0, params.v0, controller.init_state(law, params, basis))
+def initial_state(params: Params, basis: rbf.Basis, law: str, *, model: str = "intermediary", setup=None) -> State:
+    """y(0). The full model (needs `setup` for U(0)) and a sensor delay add State.inner."""
+    y = State(params.p0, params.v0, controller.init_state(law, params, basis))
+    dist = None if setup is None else setup.disturbance
+    delay = dist is not None and dist.delay
+    if model not in full.MODELS and not delay:
+        return y
+    plant_x = ()
+    if model in full.MODELS:
+        if setup is None:
+            raise ValueError("initial_state: model 'full' needs setup (U(0) sets its initial attitude)")
+        t0 = jnp.zeros((), jnp.result_type(params.m))
+        err = controller.errors(y.p, y.v, setup.reference(t0), params)
+        plant_x = full.init_state(controller.control(law, params, basis, err, y.adapt)[0], params)
+    return y._replace(inner=Inner(plant_x, dist_mod.init_sensor(params) if delay else ()))
 
 
 def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, law: str):
     """(Signals, dy/dt) at time t: one place for the closed-loop equations."""
-    err = controller.errors(y.p, y.v, setup.reference(t), params)
-    U, dadapt, S, nn = controller.control(law, params, setup.basis, err, y.adapt)
-    a_in, up, att = plant.realised_input(model, U, params)
+    ref_t = setup.reference(t)
+    err = controller.errors(y.p, y.v, ref_t, params)  # true errors: e1, e2, L2 are reported from these
+    dist, inner = setup.disturbance, y.inner
+    plant_x, sensor = (inner.plant, inner.sensor) if isinstance(inner, Inner) else ((), ())
+    err_c, att_noise, dsensor = err, None, sensor  # err_c: what the controller reads
+    if dist is not None:
+        p_m, v_m, att_noise, dsensor = dist_mod.measure(t, y.p, y.v, sensor, params, dist)
+        err_c = controller.errors(p_m, v_m, ref_t, params)
+    U, dadapt, S, nn = controller.control(law, params, setup.basis, err_c, y.adapt)
+    if model in full.MODELS:
+        eta_m = om_m = None
+        if att_noise is not None:
+            eta_m, om_m = plant_x.eta + att_noise[:3], plant_x.omega + att_noise[3:]
+        act, dplant = full.realise(U, plant_x, params, eta_meas=eta_m, omega_meas=om_m)
+        a_in, up, att = act.accel_in, act.thrust, plant_x.eta
+    else:
+        a_in, up, att = plant.realised_input(model, U, params)
+        dplant = plant_x
     dv = plant.accel(y.v, a_in, params)
+    if dist is not None and dist.n_gust:
+        dv = dv + dist_mod.gust(t, params, dist)  # gusts on top of the constant wind
     if law == "scalar":
         adapt_err_sq = (y.adapt - setup.psi_star) ** 2
     else:
         adapt_err_sq = jnp.sum(y.adapt * y.adapt) / params.Gamma
     L2 = theory.lyapunov(err.e1, err.e2, adapt_err_sq)
-    sig = Signals(err.e1, err.e2, err.chi, U, a_in, up, att, S, nn, controller.adapt_size(law, y.adapt), L2)
-    return sig, State(y.v, dv, dadapt, jax.tree.map(jnp.zeros_like, y.inner))
+    sig = Signals(err.e1, err.e2, err_c.chi, U, a_in, up, att, S, nn, controller.adapt_size(law, y.adapt), L2)
+    dinner = Inner(dplant, dsensor) if isinstance(inner, Inner) else jax.tree.map(jnp.zeros_like, inner)
+    return sig, State(y.v, dv, dadapt, dinner)
 
 
 def vector_field(params: Params, setup: Setup, *, model: str, law: str):
@@ -89,6 +129,7 @@ class Trajectory(NamedTuple):
     v: jnp.ndarray  # (T, 3)
     e1: jnp.ndarray  # (T, 3)
     e2: jnp.ndarray  # (T, 3)
+    chi: jnp.ndarray  # (T, 6) NN input (3.13)
     U: jnp.ndarray  # (T, 3)
     accel_in: jnp.ndarray  # (T, 3)
     thrust: jnp.ndarray  # (T,)
@@ -99,6 +140,7 @@ class Trajectory(NamedTuple):
     S: jnp.ndarray  # (T,)
     nn_term: jnp.ndarray  # (T,)
     L2: jnp.ndarray  # (T,)
+    inner: Any = None  # Inner trace (T, ...) of the full model / sensor states, else None
 
 
 def steps_for(t_final: float, dt: float) -> int:
@@ -118,17 +160,19 @@ def check_choice(name, value, allowed):
         raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
 
 
-def make_setup(reference=None, basis=None, psi_star=0.0) -> Setup:
+def make_setup(reference=None, basis=None, psi_star=0.0, disturbance=None) -> Setup:
+    """disturbance: None (off), or a disturbance.Spec / True / dict (see disturbance.make_spec)."""
     ref = make_reference(reference)
     basis = rbf.paper_basis() if basis is None else basis
-    return Setup(ref, basis, jnp.asarray(psi_star, dtype=jnp.result_type(float)))
+    spec = dist_mod.make_spec(disturbance, None)
+    return Setup(ref, basis, jnp.asarray(psi_star, dtype=jnp.result_type(float)), spec)
 
 
 @functools.partial(jax.jit, static_argnames=("dt", "n_save", "save_every", "model", "law", "compensated"))
 def _simulate(params, setup, *, dt, n_save, save_every, model, law, compensated):
     f = vector_field(params, setup, model=model, law=law)
     step = make_step(f, dt, compensated=compensated)
-    y0 = initial_state(params, setup.basis, law)
+    y0 = initial_state(params, setup.basis, law, model=model, setup=setup)
 
     def inner(carry, _):
         return step(*carry), None
@@ -145,10 +189,11 @@ def _simulate(params, setup, *, dt, n_save, save_every, model, law, compensated)
     sig = jax.vmap(lambda ti, yi: signals_and_rate(ti, yi, params, setup, model=model, law=law)[0])(t, ys)
     scalar = law == "scalar"
     return Trajectory(
-        t=t, p=ys.p, v=ys.v, e1=sig.e1, e2=sig.e2, U=sig.U, accel_in=sig.accel_in,
+        t=t, p=ys.p, v=ys.v, e1=sig.e1, e2=sig.e2, chi=sig.chi, U=sig.U, accel_in=sig.accel_in,
         thrust=sig.thrust, attitude=sig.attitude,
         psi_hat=ys.adapt if scalar else None, W=None if scalar else ys.adapt,
         adapt_norm=sig.adapt_norm, S=sig.S, nn_term=sig.nn_term, L2=sig.L2,
+        inner=ys.inner if isinstance(ys.inner, Inner) else None,
     )
 
 
@@ -164,6 +209,7 @@ def simulate(
     basis: Optional[rbf.Basis] = None,
     psi_star=0.0,
     compensated: bool = False,
+    disturbance="auto",
 ) -> Trajectory:
     """One closed-loop run by fixed-step RK4; returns the trace every `save_every` steps.
 
