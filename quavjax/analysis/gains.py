@@ -1,0 +1,303 @@
+"""Gain-condition study: are Theorem 1's kappa1 > 1/2, kappa2 > 1 needed, and where does the
+loop break?
+
+Theory (EQUATIONS.md): with the NN term off, U = -kappa2 e2 is a PD law on position. Per axis
+the error dynamics of the `intermediary` model are linear,
+    d/dt [e1, e2] = [[-k1, 1], [k1 (k - k1), k1 - k2 - k]] [e1, e2] + forcing,   k = K_i / m,
+with trace -(k2 + k) and determinant k1 k2: asymptotically stable iff k1 > 0 and
+k2 + K_i/m > 0 (Routh-Hurwitz). So for K >= 0 any k1, k2 > 0 is stable, and the theorem's region
+is sufficient, not necessary; negative damping K_i < -m k2 destabilises it. The scalar NN term
+only adds damping (gamma psi_hat ||varpi||^2 >= 0 while psi_hat >= 0, and psi_hat(0) > 0 keeps
+it so). The ideal_attitude model with thrust and tilt limits is outside this analysis.
+
+`run_gain_conditions` draws kappa1, kappa2 (uniform over the given ranges, across and below
+the theorem's region), K (per axis), mass and initial conditions, runs the batch through
+quavjax.mc.simulate_batch and classifies each run:
+  tracks    ultimate ||e1|| (max over t >= (1 - tail) t_final) <= track_tol
+  bounded   finite and ultimate ||e1|| <= diverge_e1, but not tracking
+  diverged  non-finite / blow-up (engine status != 0), or ultimate ||e1|| > diverge_e1, or
+            growing: the tail's max ||e1|| exceeds `growth` times the max over the window
+            before it ([1 - 2 tail, 1 - tail) t_final) and track_tol
+Default track_tol = 1 m: with gains of order 1 the steady z-offset g/(kappa1 kappa2) of the
+gravity term the NN barely cancels (EQUATIONS.md) is itself about 1 m; the table keeps
+ultimate ||e1|| / (g/(kappa1 kappa2)) for that comparison.
+Rates per region come with Clopper-Pearson intervals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional
+
+import numpy as np
+
+from .. import stats
+from ..params import Params, broadcast_batch, paper_params
+
+CLASSES = ("tracks", "bounded", "diverged")
+
+__all__ = ["CLASSES", "GainResult", "linear_prediction", "run_gain_conditions", "run_gain_study", "SCENARIOS"]
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowMaxE1:
+    """e1_window_max [m]: max ||e1|| over start_frac * t_final <= t < end_frac * t_final."""
+
+    start_frac: float = 0.5
+    end_frac: float = 0.75
+    name: str = "e1_window_max"
+
+    def init(self, sig, y, ctx):
+        import jax.numpy as jnp
+
+        return jnp.zeros((), sig.e1.dtype)
+
+    def update(self, carry, k, t, sig, y, ctx):
+        import jax.numpy as jnp
+
+        k0 = int(round(self.start_frac * ctx.n_steps))
+        k1 = int(round(self.end_frac * ctx.n_steps))
+        inside = (k >= k0) & (k < k1)
+        return jnp.where(inside, jnp.maximum(carry, jnp.sum(sig.e1 * sig.e1)), carry)
+
+    def finalize(self, carry, ctx):
+        import jax.numpy as jnp
+
+        return {"e1_window_max": jnp.sqrt(carry)}
+
+
+def linear_prediction(kappa1, kappa2, K, m):
+    """True where the PD error dynamics (NN off, intermediary model) are asymptotically stable
+    on every axis: kappa1 > 0 and kappa2 + K_i / m > 0."""
+    kappa1 = np.asarray(kappa1, float)
+    kappa2 = np.asarray(kappa2, float)
+    K = np.asarray(K, float).reshape(kappa1.shape + (3,))
+    m = np.asarray(m, float)
+    return (kappa1 > 0) & np.all(kappa2[..., None] + K / m[..., None] > 0, axis=-1)
+
+
+def _range(name, r, positive=False):
+    try:
+        lo, hi = (float(x) for x in r)
+    except Exception:
+        raise ValueError(f"{name} must be a pair (low, high), got {r!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi >= lo):
+        raise ValueError(f"{name} must be finite with low <= high, got {r!r}")
+    if positive and lo <= 0:
+        raise ValueError(f"{name} must lie in (0, inf), got {r!r}")
+    return lo, hi
+
+
+@dataclasses.dataclass
+class GainResult:
+    """One scenario: per-sample table (dict of NumPy arrays) and its settings."""
+
+    name: str
+    config: dict
+    table: dict
+    level: float = 0.95
+
+    @property
+    def n(self) -> int:
+        return int(self.table["kappa1"].shape[0])
+
+    def region_masks(self) -> dict:
+        t = self.table
+        inside = (t["kappa1"] > 0.5) & (t["kappa2"] > 1.0)
+        return {"theorem region (k1 > 1/2, k2 > 1)": inside, "outside the theorem region": ~inside,
+                "PD-stable by the linear test": t["linear_stable"], "PD-unstable by the linear test": ~t["linear_stable"]}
+
+    def rates(self) -> dict:
+        out = {}
+        cls = self.table["cls"]
+        for region, mask in self.region_masks().items():
+            if mask.sum() == 0:
+                out[region] = {"n": 0}
+                continue
+            out[region] = {c: stats.rate_with_ci(cls == c, self.level, valid=mask) for c in CLASSES}
+            out[region]["n"] = int(mask.sum())
+        pred = self.table["linear_stable"]
+        stable_emp = cls != "diverged"
+        out["linear test agrees"] = stats.rate_with_ci(pred == stable_emp, self.level)
+        return out
+
+    def verdicts(self) -> list:
+        t = self.table
+        cls = t["cls"]
+        v = []
+        r = self.rates()
+        ins = r["theorem region (k1 > 1/2, k2 > 1)"]
+        outs = r["outside the theorem region"]
+        if ins.get("n"):
+            v.append(f"[{self.name}] inside the theorem's region: "
+                     + stats.describe_rate(ins["diverged"], "runs diverged") + "; "
+                     + stats.describe_rate(ins["tracks"], f"runs track within {self.config['track_tol']} m"))
+        if outs.get("n"):
+            v.append(f"[{self.name}] outside the theorem's region: "
+                     + stats.describe_rate(outs["diverged"], "runs diverged") + "; "
+                     + stats.describe_rate(outs["tracks"], f"runs track within {self.config['track_tol']} m"))
+        kpos = np.all(t["K"] >= 0, axis=-1)
+        below = ~((t["kappa1"] > 0.5) & (t["kappa2"] > 1.0)) & kpos
+        if below.sum():
+            rr = stats.rate_with_ci(cls[below] == "diverged", self.level)
+            claim = "holds" if rr["k"] == 0 else "FAILS"
+            v.append(f"[{self.name}] 'PD law stable for any kappa > 0 when K >= 0' {claim} here: among "
+                     f"{rr['n']} runs with K >= 0 outside the theorem's region, "
+                     + stats.describe_rate(rr, "diverged"))
+        nd = cls != "diverged"
+        if nd.any():
+            q = np.percentile(t["ult_over_offset"][nd], [5, 50, 95])
+            v.append(f"[{self.name}] non-diverged runs: ultimate ||e1|| / (g/(kappa1 kappa2)) = {q[1]:.3g} at the "
+                     f"median (5-95 %: {q[0]:.3g} .. {q[2]:.3g}; n = {int(nd.sum())}): the gravity offset sets the "
+                     "tracking error at these gains")
+        d = cls == "diverged"
+        if d.any():
+            T = self.config["t_final"]
+            fell = d & (t["time_uz_nonpos"] >= 0.5 * T)
+            v.append(f"[{self.name}] of the {int(d.sum())} diverged runs, {int(fell.sum())} requested Uz <= 0 "
+                     f"(no upward thrust) for more than half the run; {int((d & t['growing']).sum())} were "
+                     "flagged by growth rather than by size")
+        dis = (t["linear_stable"] != (cls != "diverged"))
+        v.append(f"[{self.name}] the linear PD test (k2 + K/m > 0) disagrees with the simulation in "
+                 f"{int(dis.sum())}/{self.n} runs ({int((dis & t['linear_stable']).sum())} predicted stable but "
+                 f"diverged, {int((dis & ~t['linear_stable']).sum())} predicted unstable but not diverged "
+                 f"within {self.config['t_final']} s)")
+        return v
+
+    def summary(self) -> dict:
+        t = self.table
+        counts = {c: int((t["cls"] == c).sum()) for c in CLASSES}
+        return {"name": self.name, "n": self.n, "config": self.config, "counts": counts,
+                "rates": _jsonable(self.rates()), "verdicts": self.verdicts()}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (np.floating, float)):
+        return float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    return x
+
+
+def run_gain_conditions(
+    n: int = 512,
+    seed: int = 0,
+    *,
+    kappa1_range=(0.05, 3.0),
+    kappa2_range=(0.05, 4.0),
+    K_range=(0.0, 1.0),
+    mass_range=(0.3, 1.0),
+    p0_spread: float = 1.0,
+    v0_spread: float = 1.0,
+    model: str = "intermediary",
+    law: str = "scalar",
+    thrust_to_weight: float = math.inf,
+    tilt_max: float = math.inf,
+    reference=None,
+    basis=None,
+    base: Optional[Params] = None,
+    t_final: float = 20.0,
+    dt: float = 5e-3,
+    track_tol: float = 1.0,
+    diverge_e1: float = 1e3,
+    growth: float = 2.0,
+    tail: float = 0.25,
+    level: float = 0.95,
+    name: Optional[str] = None,
+    chunk_size: Optional[int] = None,
+) -> GainResult:
+    """Sample gains across and below Theorem 1's region and classify each run (module doc).
+
+    Draws (NumPy default_rng(seed)): kappa1 ~ U(kappa1_range), kappa2 ~ U(kappa2_range),
+    K_i ~ U(K_range) per axis, m ~ U(mass_range), p0 = base p0 + U(-p0_spread, p0_spread)^3,
+    v0 likewise. thrust_to_weight: thrust_max = ratio * m * g (ideal_attitude only; inf = none);
+    tilt_max [rad]. Everything else from `base` (default: the paper's values).
+    """
+    from ..mc.engine import simulate_batch
+    from ..mc.metrics import FinalE1, MaxAdapt, MaxE1, MaxNN, TimeUzNonpos, UltimateE1
+
+    if not (isinstance(n, int) and n >= 1):
+        raise ValueError(f"n must be an int >= 1, got {n!r}")
+    k1r = _range("kappa1_range", kappa1_range, positive=True)
+    k2r = _range("kappa2_range", kappa2_range, positive=True)
+    Kr = _range("K_range", K_range)
+    mr = _range("mass_range", mass_range, positive=True)
+    for nm, v in (("p0_spread", p0_spread), ("v0_spread", v0_spread)):
+        if not (v >= 0 and math.isfinite(v)):
+            raise ValueError(f"{nm} must be finite and >= 0, got {v}")
+    if not (thrust_to_weight > 1.0):
+        raise ValueError(f"thrust_to_weight must be > 1 (or inf), got {thrust_to_weight}")
+    if not (tilt_max > 0):
+        raise ValueError(f"tilt_max must be > 0 (or inf), got {tilt_max}")
+    if (math.isfinite(thrust_to_weight) or math.isfinite(tilt_max)) and model == "intermediary":
+        raise ValueError("thrust_to_weight / tilt_max act only in model='ideal_attitude'")
+    if not (track_tol > 0 and diverge_e1 > track_tol):
+        raise ValueError(f"need 0 < track_tol < diverge_e1, got {track_tol}, {diverge_e1}")
+    if not (0 < tail < 0.5):
+        raise ValueError(f"tail must lie in (0, 0.5), got {tail}")
+    if not (growth > 1):
+        raise ValueError(f"growth must be > 1, got {growth}")
+
+    rng = np.random.default_rng(seed)
+    k1 = rng.uniform(*k1r, n)
+    k2 = rng.uniform(*k2r, n)
+    K = rng.uniform(*Kr, (n, 3))
+    m = rng.uniform(*mr, n)
+    base = (base or paper_params())
+    p0 = np.asarray(base.p0, float) + rng.uniform(-p0_spread, p0_spread, (n, 3))
+    v0 = np.asarray(base.v0, float) + rng.uniform(-v0_spread, v0_spread, (n, 3))
+    g = float(np.asarray(base.g))
+    pb = broadcast_batch(base, n)
+    pb = pb.replace(kappa1=k1, kappa2=k2, K=K, m=m, p0=p0, v0=v0,
+                    thrust_max=np.full(n, thrust_to_weight) * m * g, tilt_max=np.full(n, float(tilt_max)))
+    res = simulate_batch(pb, t_final=t_final, dt=dt, model=model, law=law, reference=reference, basis=basis,
+                         metrics=[MaxE1(), FinalE1(), UltimateE1(fraction=tail), MaxAdapt(), MaxNN(), TimeUzNonpos(),
+                                  WindowMaxE1(1.0 - 2.0 * tail, 1.0 - tail)],
+                         progress=False, chunk_size=chunk_size)
+    t = res.table
+    status = np.asarray(t["status"])
+    ult = np.asarray(t["ultimate_e1"], float)
+    win = np.asarray(t["e1_window_max"], float)
+    growing = (ult > growth * win) & (ult > track_tol)
+    diverged = (status != 0) | ~np.isfinite(ult) | (ult > diverge_e1) | growing
+    tracks = ~diverged & (ult <= track_tol)
+    cls = np.where(diverged, "diverged", np.where(tracks, "tracks", "bounded"))
+    table = dict(kappa1=k1, kappa2=k2, K=K, m=m, p0=p0, v0=v0, cls=cls, status=status,
+                 ultimate_e1=ult, max_e1=np.asarray(t["max_e1"], float), final_e1=np.asarray(t["final_e1"], float),
+                 max_adapt=np.asarray(t["max_adapt"], float), max_nn=np.asarray(t["max_nn"], float),
+                 time_uz_nonpos=np.asarray(t["time_uz_nonpos"], float),
+                 linear_stable=linear_prediction(k1, k2, K, m),
+                 z_offset_pred=g / (k1 * k2), ult_over_offset=ult / (g / (k1 * k2)),
+                 e1_window_max=win, growing=growing)
+    config = dict(n=n, seed=seed, kappa1_range=k1r, kappa2_range=k2r, K_range=Kr, mass_range=mr,
+                  p0_spread=p0_spread, v0_spread=v0_spread, model=model, law=law,
+                  thrust_to_weight=thrust_to_weight if math.isfinite(thrust_to_weight) else "inf",
+                  tilt_max=tilt_max if math.isfinite(tilt_max) else "inf", t_final=t_final, dt=dt,
+                  track_tol=track_tol, diverge_e1=diverge_e1, growth=growth, tail=tail, level=level)
+    nm = name or (f"{model}, K in [{Kr[0]:g}, {Kr[1]:g}]"
+                  + (f", T/W {thrust_to_weight:g}" if math.isfinite(thrust_to_weight) else "")
+                  + (f", tilt <= {tilt_max:.2g} rad" if math.isfinite(tilt_max) else ""))
+    return GainResult(nm, config, table, level)
+
+
+SCENARIOS = {
+    "pd_nonneg_damping": dict(model="intermediary", K_range=(0.0, 1.0)),
+    "negative_damping": dict(model="intermediary", K_range=(-3.0, 0.0)),
+    "ideal_attitude_limits": dict(model="ideal_attitude", K_range=(0.0, 1.0), thrust_to_weight=2.0, tilt_max=0.6),
+}
+
+
+def run_gain_study(n: int = 512, seed: int = 0, scenarios=None, **kw) -> list:
+    """The three scenarios of the issue (SCENARIOS), each a GainResult, same draws per seed."""
+    scenarios = SCENARIOS if scenarios is None else scenarios
+    out = []
+    for name, sc in scenarios.items():
+        args = dict(kw)
+        args.update(sc)
+        out.append(run_gain_conditions(n, seed, name=name, **args))
+    return out
