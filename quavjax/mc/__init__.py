@@ -1,0 +1,26 @@
+"""Monte Carlo engine: uncertainty specs, sampling designs, ``simulate_batch`` with streaming
+metrics (chunked, sharded over local devices, resumable), result tables and summaries."""
+
+from .engine import STATUS_NAMES, run, simulate_batch
+from .metrics import Ctx, Metric, default_metrics
+from .results import Results, column_stats, format_summary, load_results, summary
+from .sampling import sample
+from .spec import Dist, FieldSpec, UncertaintySpec
+
+__all__ = [
+    "Ctx",
+    "Dist",
+    "FieldSpec",
+    "Metric",
+    "Results",
+    "STATUS_NAMES",
+    "UncertaintySpec",
+    "column_stats",
+    "default_metrics",
+    "format_summary",
+    "load_results",
+    "run",
+    "sample",
+    "simulate_batch",
+    "summary",
+]

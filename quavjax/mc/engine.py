@@ -1,0 +1,663 @@
+"""``simulate_batch``: many closed loops per call, metrics streamed in the scan carry.
+
+Layout of one call:
+  host Params batch (N) -> fixed-size chunks (C, a multiple of the device count; the last one
+  padded by repeating its last row, so one compiled kernel serves every chunk) -> each chunk
+  ``device_put`` with a NamedSharding over a 1-D Mesh of the local devices (sample axis
+  split) -> jit(vmap(scan)) -> per-sample metrics, status -> host table.
+  Chunk i + 1 is dispatched before chunk i is fetched, so host work overlaps device work.
+
+Per sample, the scan carry holds (k, y, Kahan term, metric carries, status, fail step). In step
+k the RK4 first stage evaluates ``sim.signals_and_rate(t_k, y_k)``; the same Signals feed the
+metrics (no second evaluation). After a failure the sample's state is frozen at its last good
+value and its metric updates stop, so NaN or inf never enters a metric carry.
+status: 0 ok, 1 diverged (some |state component| > blowup), 2 non-finite (state or signals);
+fail_step: the step index k whose state failed (-1 if none).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import os
+import time
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .. import basis as rbf
+from .. import controller, plant, sim
+from ..integrate import kahan_add
+from ..params import VECTOR_FIELDS, Params, field_names
+from ..reference import describe
+from . import metrics as metrics_mod
+from . import store
+from .metrics import Ctx
+from .progress import Progress
+from .results import Results, param_columns
+
+STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE = 0, 1, 2
+STATUS_NAMES = {0: "ok", 1: "diverged", 2: "non-finite"}
+DEFAULT_CHUNK = 16384
+
+try:  # the `full` model, when present
+    from .. import full as _full
+
+    _MODELS = tuple(plant.MODELS) + tuple(getattr(_full, "MODELS", ()))
+except Exception:  # pragma: no cover
+    _MODELS = tuple(plant.MODELS)
+
+
+# --- the per-sample kernel -------------------------------------------------------------------
+
+
+def _tree_where(c, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+def _all_finite(tree) -> jnp.ndarray:
+    """True if every leaf is finite (one isfinite of a sum: NaN and inf propagate through it)."""
+    leaves = [jnp.sum(x) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+    return jnp.isfinite(sum(leaves[1:], leaves[0]))
+
+
+def _max_abs(tree) -> jnp.ndarray:
+    leaves = [jnp.max(jnp.abs(x)) for x in jax.tree.leaves(tree)]
+    return functools.reduce(jnp.maximum, leaves)
+
+
+def _axpy(a, x, y):
+    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+
+
+def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compensated):
+    """The scan body of one sample: (carry) -> (carry, (sig_k, k)) and the final-state update."""
+    ctx = Ctx(p, ex, dt, n_steps)
+    dtype = jnp.result_type(p.kappa1)
+
+    def rate(t, y):
+        return sim.signals_and_rate(t, y, p, setup, model=model, law=law)
+
+    def f(t, y):
+        return rate(t, y)[1]
+
+    def update_metrics(mc, k, t, sig, y, ok):
+        new = tuple(m.update(c, k, t, sig, y, ctx) for m, c in zip(metrics, mc))
+        return _tree_where(ok, new, mc)
+
+    def body(carry, _):
+        k, y, comp, mc, status, fstep = carry
+        t = k.astype(dtype) * dt
+        sig, k1 = rate(t, y)
+        active = status == STATUS_OK
+        # finiteness of the rate (computed anyway) stands for the signals: checking every
+        # signal would keep signals no metric uses (arcsin, arctan of the attitude) alive
+        sig_ok = _all_finite(k1)
+        mc = update_metrics(mc, k, t, sig, y, active & sig_ok)
+        # RK4 from the k1 already evaluated (same arithmetic as integrate.rk4_increment)
+        k2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
+        k3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
+        k4 = f(t + dt, _axpy(dt, k3, y))
+        dy = jax.tree.map(lambda a, b, c, d: (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), k1, k2, k3, k4)
+        if compensated:
+            y_new, comp_new = kahan_add(y, comp, dy)
+        else:
+            y_new, comp_new = jax.tree.map(jnp.add, y, dy), comp
+        y_ok = _all_finite(y_new)
+        small = _max_abs(y_new) <= blowup
+        code = jnp.where(~sig_ok | ~y_ok, STATUS_NONFINITE, jnp.where(small, STATUS_OK, STATUS_DIVERGED))
+        fail_now = active & (code != STATUS_OK)
+        status = jnp.where(fail_now, code, status).astype(jnp.int32)
+        fstep = jnp.where(fail_now, jnp.where(sig_ok, k + 1, k), fstep).astype(jnp.int32)
+        keep = status == STATUS_OK
+        y = _tree_where(keep, y_new, y)
+        comp = _tree_where(keep, comp_new, comp)
+        return (k + 1, y, comp, mc, status, fstep), sig
+
+    def final(carry):
+        k, y, comp, mc, status, fstep = carry
+        t = k.astype(dtype) * dt
+        sig, k1 = rate(t, y)
+        active = status == STATUS_OK
+        sig_ok = _all_finite(k1)
+        mc = update_metrics(mc, k, t, sig, y, active & sig_ok)
+        fail_now = active & ~sig_ok
+        status = jnp.where(fail_now, STATUS_NONFINITE, status).astype(jnp.int32)
+        fstep = jnp.where(fail_now, k, fstep).astype(jnp.int32)
+        return (k, y, comp, mc, status, fstep), sig
+
+    def init():
+        y0 = sim.initial_state(p, setup.basis, law, model=model, setup=setup)
+        # init gets zeros of the right shapes (it must not count state 0: update does)
+        shapes = jax.eval_shape(lambda y: rate(jnp.zeros((), dtype), y)[0], y0)
+        sig_z = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        mc0 = tuple(m.init(sig_z, y0, ctx) for m in metrics)
+        zero = jnp.zeros((), jnp.int32)
+        return (zero, y0, jax.tree.map(jnp.zeros_like, y0), mc0, zero, zero - 1)
+
+    return init, body, final, ctx
+
+
+def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compensated, unroll):
+    init, body, final, ctx = _make_body(
+        p, ex, setup, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
+        blowup=blowup, compensated=compensated,
+    )
+
+    def step(carry, _):
+        return body(carry, _)[0], None
+
+    carry, _ = jax.lax.scan(step, init(), None, length=n_steps, unroll=unroll)
+    carry, _ = final(carry)
+    _, _, _, mc, status, fstep = carry
+    out = {}
+    for m, c in zip(metrics, mc):
+        for key, val in m.finalize(c, ctx).items():
+            if key in out or key in ("status", "fail_step"):
+                raise ValueError(f"metrics: output column {key!r} is produced twice")
+            out[key] = jnp.asarray(val)
+    out["status"] = status
+    out["fail_step"] = fstep
+    return out
+
+
+_STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", "block", "mesh")
+
+
+def _blocked(fn, block):
+    """Apply a per-sample fn to a local batch in fixed blocks of ``block`` samples (lax.map over
+    blocks of vmap), so the compiled per-block code does not depend on the chunk size or on
+    how many devices share the chunk: that is what makes results bitwise independent of both."""
+
+    def local(params, extras, setup, blowup):
+        nloc = jax.tree.leaves(params)[0].shape[0]
+        nb = nloc // block
+        split = lambda x: x.reshape((nb, block) + x.shape[1:])  # noqa: E731
+        pe = jax.tree.map(split, (params, extras))
+        out = jax.lax.map(lambda a: jax.vmap(fn, in_axes=(0, 0, None, None))(a[0], a[1], setup, blowup), pe)
+        return jax.tree.map(lambda x: x.reshape((nloc,) + x.shape[2:]), out)
+
+    return local
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _run_chunk(params, extras, setup, blowup, *, dt, n_steps, model, law, metrics, compensated, unroll, block, mesh):
+    fn = functools.partial(
+        _one_sample, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
+        compensated=compensated, unroll=unroll,
+    )
+    s, r = PartitionSpec("sample"), PartitionSpec()
+    local = jax.shard_map(_blocked(fn, block), mesh=mesh, in_specs=(s, s, r, r), out_specs=s, check_vma=False)
+    return local(params, extras, setup, blowup)
+
+
+def _tilt(a):
+    """Angle of the realised input acceleration from the vertical (as metrics.MaxTilt)."""
+    return jnp.arccos(jnp.clip(a[2] / jnp.sqrt(jnp.maximum(jnp.sum(a * a), 1e-30)), -1.0, 1.0))
+
+
+def _trace_record(sig, y, law):
+    return {
+        "e1_norm": jnp.sqrt(jnp.sum(sig.e1 * sig.e1)),
+        "e1": sig.e1,
+        "p": y.p,
+        "U_norm": jnp.sqrt(jnp.sum(sig.U * sig.U)),
+        "Uz": sig.U[2],
+        "thrust": sig.thrust,
+        "tilt": _tilt(sig.accel_in),
+        "adapt": sig.adapt_norm,
+        "nn_term": sig.nn_term,
+        "L2": sig.L2,
+    }
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "model", "law", "compensated", "every"))
+def _run_traces(params, extras, setup, blowup, *, dt, n_steps, model, law, compensated, every):
+    def one(p, ex):
+        init, body, final, _ = _make_body(
+            p, ex, setup, dt=dt, n_steps=n_steps, model=model, law=law, metrics=(),
+            blowup=blowup, compensated=compensated,
+        )
+
+        def inner(carry, _):
+            return body(carry, _)[0], None
+
+        def outer(carry, _):
+            y = carry[1]
+            dtype = jnp.result_type(p.kappa1)
+            sig, _ = sim.signals_and_rate(carry[0].astype(dtype) * dt, y, p, setup, model=model, law=law)
+            rec = _trace_record(sig, y, law)
+            carry, _ = jax.lax.scan(inner, carry, None, length=every)
+            return carry, rec
+
+        carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
+        carry, sig = final(carry)
+        last = _trace_record(sig, carry[1], law)
+        recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
+        return recs, carry[4], carry[5]
+
+    return jax.vmap(one)(params, extras)
+
+
+# --- host side -------------------------------------------------------------------------------
+
+
+def _host_batch(params_batch) -> tuple[dict[str, np.ndarray], int]:
+    """Params batch -> dict of host arrays with the sample axis; unbatched leaves broadcast."""
+    if not isinstance(params_batch, Params):
+        raise ValueError(f"params_batch must be a quavjax Params batch, got {type(params_batch).__name__}")
+    raw = {f: np.asarray(getattr(params_batch, f)) for f in field_names()}
+    n = None
+    for f, v in raw.items():
+        unbatched = (3,) if f in VECTOR_FIELDS else ()
+        if v.shape != unbatched:
+            if v.ndim == 0 or (f in VECTOR_FIELDS and v.shape[1:] != (3,)) or (f not in VECTOR_FIELDS and v.ndim != 1):
+                raise ValueError(
+                    f"params_batch.{f} must have shape (N,{' 3' if f in VECTOR_FIELDS else ''}), got {v.shape}"
+                )
+            if n is None:
+                n = v.shape[0]
+            elif v.shape[0] != n:
+                raise ValueError(f"params_batch.{f} has {v.shape[0]} samples, other fields have {n}")
+    if n is None:
+        raise ValueError("params_batch has no sample axis (use params.broadcast_batch(p, n) or mc.sample)")
+    out = {}
+    for f, v in raw.items():
+        target = (n, 3) if f in VECTOR_FIELDS else (n,)
+        out[f] = np.broadcast_to(v, target) if v.shape != target else v
+    return out, int(n)
+
+
+def _host_extras(extras, n):
+    if extras is None:
+        return None
+    leaves = jax.tree.leaves(extras)
+    for x in leaves:
+        if np.ndim(x) == 0 or np.shape(x)[0] != n:
+            raise ValueError(f"extras: every leaf needs the sample axis of length {n}, got shape {np.shape(x)}")
+    return jax.tree.map(np.asarray, extras)
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+def _local_devices(devices):
+    if devices is None:
+        return list(jax.local_devices())
+    if isinstance(devices, int):
+        all_dev = jax.local_devices()
+        if not 1 <= devices <= len(all_dev):
+            raise ValueError(f"devices must be between 1 and {len(all_dev)} (local devices), got {devices}")
+        return list(all_dev[:devices])
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must be None, an int >= 1 or a non-empty list of jax devices")
+    return devices
+
+
+def _hash_arrays(h, tree):
+    for x in jax.tree.leaves(tree):
+        a = np.ascontiguousarray(np.asarray(x))
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(a.tobytes())
+
+
+def _versions():
+    import importlib.metadata as md
+    import platform
+
+    out = {"python": platform.python_version()}
+    for dist in ("quavjax", "jax", "jaxlib", "numpy"):
+        try:
+            out[dist] = md.version(dist)
+        except Exception:
+            pass
+    return out
+
+
+def _git():
+    import subprocess
+
+    path = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    try:
+        sha = subprocess.run(["git", "-C", path, "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5, check=True).stdout.strip()
+        st = subprocess.run(["git", "-C", path, "status", "--porcelain", "--untracked-files=no"],
+                            capture_output=True, text=True, timeout=5, check=True).stdout
+        return {"commit": sha or None, "dirty": bool(st.strip())}
+    except Exception:
+        return {"commit": None, "dirty": None}
+
+
+def _json_safe(x):
+    return json.loads(json.dumps(x, default=lambda o: repr(o)))
+
+
+def _trace_every(n_steps, trace_every):
+    if trace_every is None:
+        want = max(1, math.ceil(n_steps / 2000))
+        for e in range(want, n_steps + 1):
+            if n_steps % e == 0:
+                return e
+    if isinstance(trace_every, bool) or not isinstance(trace_every, int) or trace_every < 1 or n_steps % trace_every:
+        raise ValueError(f"trace_every must be an int >= 1 dividing the step count {n_steps}, got {trace_every!r}")
+    return trace_every
+
+
+def simulate_batch(
+    params_batch: Params,
+    *,
+    t_final: float = 20.0,
+    dt: float = 1e-3,
+    model: str = "intermediary",
+    law: str = "scalar",
+    reference=None,
+    basis: Optional[rbf.Basis] = None,
+    psi_star=0.0,
+    disturbance=None,
+    metrics="default",
+    chunk_size: Optional[int] = None,
+    save_traces=0,
+    trace_every: Optional[int] = None,
+    worst_traces: int = 0,
+    worst_by: str = "max_e1_after",
+    extras=None,
+    out_dir: Optional[str] = None,
+    progress: bool = True,
+    devices=None,
+    blowup: float = 1e6,
+    compensated: bool = False,
+    unroll: int = 1,
+    block_size: int = 1024,
+    meta: Optional[dict] = None,
+    on_chunk=None,
+) -> Results:
+    """Run every sample of a Params batch (leading axis N) by fixed-step RK4, streaming metrics.
+
+    t_final, dt, model, law, reference, basis, psi_star, compensated: as ``quavjax.simulate``.
+    disturbance: None (off) or what ``sim.make_setup`` accepts.
+    metrics: "default" (``metrics.default_metrics()``) or a list of Metric objects / names.
+    chunk_size: the most samples per compiled call (default 16384); the run uses
+      ceil(N / chunk_size) equal chunks, each rounded up to a multiple of block_size x devices
+      (the last chunk is padded by repeating its last sample). Memory is bounded by it, not by N.
+    save_traces: int m (m evenly spaced samples) or a list of sample indices whose decimated
+      traces (every ``trace_every`` steps; default: at most ~2000 points) are kept:
+      t, ||e1||, e1, p, ||U||, Uz, thrust, tilt (of the realised input), psi_hat (or ||W||), NN
+      term, L2.
+    worst_traces, worst_by: also keep the traces of the k worst samples (failed ones first,
+      then the largest ``worst_by``), re-simulated after the run.
+    extras: an optional pytree with the sample axis on every leaf, passed to metrics as ctx.extras.
+    out_dir: stream each finished chunk atomically to out_dir/chunk_*.npz; a rerun with the same
+      inputs resumes (finished chunks are loaded, not recomputed).
+    progress: a progress line over chunks on stderr (samples/s, sample-steps/s, ETA).
+    devices: None (all local devices), an int (the first n) or a list of devices; the sample
+      axis is sharded over them (NamedSharding over a 1-D Mesh).
+    blowup: a sample whose |state component| exceeds this is flagged diverged (status 1).
+    block_size: samples per compiled block (each device runs its share of a chunk as a loop over
+      blocks of this size); results are bitwise independent of chunk_size and of the device
+      count for a given block_size (and dtype, flags and machine). Capped at N.
+    unroll: lax.scan unroll factor. meta: JSON-able dict stored in the metadata (seed, spec...).
+    on_chunk: optional callback(chunk_index, n_chunks) after each finished chunk.
+    """
+    t_start = time.perf_counter()
+    sim.check_choice("model", model, _MODELS)
+    sim.check_choice("law", law, controller.LAWS)
+    n_steps = sim.steps_for(t_final, dt)
+    dt = float(dt)
+    metric_objs = metrics_mod.resolve(metrics)
+    if not (isinstance(blowup, (int, float)) and not isinstance(blowup, bool) and blowup > 0):
+        raise ValueError(f"blowup must be a number > 0, got {blowup!r}")
+    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
+        raise ValueError(f"unroll must be an int >= 1, got {unroll!r}")
+    host, n = _host_batch(params_batch)
+    host_ex = _host_extras(extras, n)
+    devs = _local_devices(devices)
+    n_dev = len(devs)
+    if chunk_size is None:
+        chunk = min(n, DEFAULT_CHUNK)
+    else:
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
+            raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
+        chunk = int(chunk_size)
+    if isinstance(block_size, bool) or not isinstance(block_size, (int, np.integer)) or block_size < 1:
+        raise ValueError(f"block_size must be an int >= 1, got {block_size!r}")
+    block = int(min(block_size, n))  # no block larger than the batch
+    unit = block * n_dev
+    # balanced chunks: as many as chunk_size asks for, each a whole number of device blocks,
+    # so padding stays below one unit per chunk
+    n_chunks = -(-n // chunk)
+    chunk = -(-(-(-n // n_chunks)) // unit) * unit
+    n_chunks = -(-n // chunk)
+    trace_idx = _trace_indices(save_traces, n)
+    if isinstance(worst_traces, bool) or not isinstance(worst_traces, int) or worst_traces < 0:
+        raise ValueError(f"worst_traces must be an int >= 0, got {worst_traces!r}")
+    every = _trace_every(n_steps, trace_every) if (len(trace_idx) or worst_traces) else None
+
+    dtype = jnp.result_type(float)
+    setup_kw = {} if disturbance is None else {"disturbance": disturbance}
+    setup = sim.make_setup(reference, basis, psi_star, **setup_kw)
+    mesh = Mesh(np.asarray(devs), ("sample",))
+    sharded = NamedSharding(mesh, PartitionSpec("sample"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    setup_d = jax.device_put(setup, replicated)
+    blowup_d = jax.device_put(jnp.asarray(blowup, dtype), replicated)
+    static = dict(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metric_objs,
+                  compensated=bool(compensated), unroll=unroll)
+    chunk_static = dict(static, block=block, mesh=mesh)
+
+    config = {
+        "n": n, "t_final": float(t_final), "dt": dt, "n_steps": n_steps, "model": model, "law": law,
+        "reference": _json_safe(describe(setup.reference)),
+        "basis": {"size": setup.basis.size, "width": float(np.asarray(setup.basis.width))},
+        "psi_star": float(np.asarray(psi_star)), "disturbance": repr(disturbance),
+        "metrics": [repr(m) for m in metric_objs], "chunk_size": chunk, "n_chunks": n_chunks,
+        "blowup": float(blowup), "compensated": bool(compensated), "unroll": unroll, "block_size": block,
+        "dtype": np.dtype(dtype).name,
+    }
+
+    def chunk_inputs(i):
+        lo, hi = i * chunk, min((i + 1) * chunk, n)
+        idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad by repeating the last row
+        p = Params(**{f: jnp.asarray(v[idx], dtype=dtype) for f, v in host.items()})
+        ex = None if host_ex is None else jax.tree.map(lambda x: jnp.asarray(x[idx]), host_ex)
+        return jax.device_put(p, sharded), (None if ex is None else jax.device_put(ex, sharded)), lo, hi
+
+    def launch(i):
+        p, ex, lo, hi = chunk_inputs(i)
+        return _run_chunk(p, ex, setup_d, blowup_d, **chunk_static), lo, hi
+
+    names = _output_names(host, host_ex, setup_d, blowup_d, dtype, static)
+
+    # resume
+    st = None
+    done: dict[int, dict[str, np.ndarray]] = {}
+    if out_dir is not None:
+        h = hashlib.sha256(json.dumps({k: v for k, v in config.items() if k != "n_chunks"}, sort_keys=True).encode())
+        _hash_arrays(h, host)
+        _hash_arrays(h, host_ex)
+        _hash_arrays(h, setup)
+        st = store.ChunkStore(out_dir, key=h.hexdigest(), n_chunks=n_chunks, config=_json_safe(config))
+        done = st.load_finished()
+
+    todo = [i for i in range(n_chunks) if i not in done]
+    bar = Progress(n, n_chunks, n_steps, enabled=progress)
+    bar.skip(sum(min((i + 1) * chunk, n) - i * chunk for i in done), len(done))
+    out_cols: Optional[dict[str, np.ndarray]] = None
+
+    def put(cols, lo, hi):
+        nonlocal out_cols
+        if out_cols is None:
+            out_cols = {k: np.empty((n,) + np.shape(v)[1:], dtype=np.asarray(v).dtype) for k, v in cols.items()}
+        for k, v in cols.items():
+            out_cols[k][lo:hi] = v[: hi - lo]
+
+    for i, cols in done.items():
+        missing = [k for k in names if k not in cols]
+        if missing:
+            raise ValueError(f"out_dir chunk {i} lacks columns {missing}; delete {out_dir!r} to start over")
+        put({k: cols[k] for k in names}, i * chunk, min((i + 1) * chunk, n))
+
+    t_first = None
+    computed_samples = 0
+    t_after_first = None
+    # the first chunk runs alone (compile + one chunk, timed); then chunk i + 1 is dispatched
+    # before chunk i is fetched
+    pending = launch(todo[0]) if todo else None
+    for j, i in enumerate(todo):
+        out, lo, hi = pending
+        if j == 0:
+            jax.block_until_ready(out)
+        pending = launch(todo[j + 1]) if j + 1 < len(todo) else None
+        cols = {k: np.asarray(out[k])[: hi - lo] for k in names}
+        now = time.perf_counter()
+        if t_first is None:
+            t_first = now - t_start
+            t_after_first = now
+            bar.warm(hi - lo)
+        else:
+            computed_samples += hi - lo
+            bar.update(hi - lo)
+        if st is not None:
+            st.write(i, {**cols, "sample_index": np.arange(lo, hi, dtype=np.int64)})
+        put(cols, lo, hi)
+        if on_chunk is not None:
+            on_chunk(i, n_chunks)
+    bar.close()
+    t_end = time.perf_counter()
+
+    table = param_columns(host, dtype)
+    table["sample_index"] = np.arange(n, dtype=np.int64)
+    assert out_cols is not None
+    status = out_cols.pop("status").astype(np.int8)
+    fail_step = out_cols.pop("fail_step").astype(np.int32)
+    table.update(out_cols)
+    table["status"] = status
+    table["fail_step"] = fail_step
+    table["fail_time"] = np.where(fail_step >= 0, fail_step * dt, np.nan)
+
+    # traces (chosen samples, then the worst ones)
+    traces = None
+    worst_idx = _worst_indices(table, worst_by, worst_traces) if worst_traces else np.zeros(0, np.int64)
+    all_idx = np.concatenate([trace_idx, worst_idx]).astype(np.int64)
+    if len(all_idx):
+        traces = _collect_traces(all_idx, len(trace_idx), host, host_ex, setup_d, blowup_d, dtype, sharded, n_dev,
+                                 dt=dt, n_steps=n_steps, model=model, law=law, compensated=bool(compensated),
+                                 every=every)
+
+    steady = (computed_samples * n_steps / (t_end - t_after_first)) if computed_samples and t_end > t_after_first else None
+    metadata = {
+        "config": config,
+        "devices": [str(d) for d in devs],
+        "n_devices": n_dev,
+        "columns": {"metrics": [k for k in names if k not in ("status", "fail_step")], "params": [k for k in param_columns(_take(host, slice(0, 1)), dtype)]},
+        "status_codes": STATUS_NAMES,
+        "units": metrics_mod.UNITS,
+        "settle_time": _settle_meta(metric_objs, t_final),
+        "timing": {
+            "wall_s": t_end - t_start,
+            "first_chunk_s": t_first,
+            "chunks_computed": len(todo),
+            "chunks_loaded": len(done),
+            "steady_sample_steps_per_s": steady,
+        },
+        "versions": _versions(),
+        "git": _git(),
+        "meta": _json_safe(meta or {}),
+    }
+    if st is not None:
+        metadata["out_dir"] = os.path.abspath(out_dir)
+    res = Results(table=table, traces=traces, metadata=metadata)
+    if st is not None:
+        res.to_npz(os.path.join(out_dir, "results.npz"))
+    return res
+
+
+def _output_names(host, host_ex, setup, blowup, dtype, static) -> list[str]:
+    """Output columns in the metrics' declaration order (jit returns dicts sorted by key)."""
+    p1 = Params(**{f: jax.ShapeDtypeStruct(np.shape(v)[1:], dtype) for f, v in host.items()})
+    ex1 = None if host_ex is None else jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], x.dtype), host_ex)
+    names = []
+
+    def f(p, ex):
+        out = _one_sample(p, ex, setup, blowup, **static)
+        names.extend(out)
+        return out
+
+    jax.eval_shape(f, p1, ex1)
+    return names
+
+
+def _settle_meta(metric_objs, t_final):
+    for m in metric_objs:
+        if isinstance(m, metrics_mod.MaxE1After):
+            return 0.5 * float(t_final) if m.settle_time is None else float(m.settle_time)
+    return None
+
+
+def _trace_indices(save_traces, n) -> np.ndarray:
+    if isinstance(save_traces, bool):
+        raise ValueError(f"save_traces must be an int >= 0 or a list of sample indices, got {save_traces!r}")
+    if isinstance(save_traces, (int, np.integer)):
+        m = int(save_traces)
+        if m < 0:
+            raise ValueError(f"save_traces must be >= 0, got {m}")
+        m = min(m, n)
+        return np.unique(np.round(np.linspace(0, n - 1, m)).astype(np.int64)) if m else np.zeros(0, np.int64)
+    idx = np.asarray(list(save_traces), dtype=np.int64)
+    if idx.ndim != 1 or (idx.size and (idx.min() < 0 or idx.max() >= n)):
+        raise ValueError(f"save_traces indices must lie in [0, {n - 1}], got {list(save_traces)[:10]}")
+    return idx
+
+
+def _worst_indices(table, by, k) -> np.ndarray:
+    if by not in table:
+        raise ValueError(f"worst_by must be a metric column, one of {sorted(table)}; got {by!r}")
+    n = len(table["status"])
+    failed = table["status"] != 0
+    val = np.asarray(table[by], dtype=np.float64)
+    # failed first (earliest failure first), then ok samples by descending value (NaN last)
+    key_fail = np.where(failed, table["fail_step"].astype(np.float64), np.inf)
+    key_val = np.where(failed | ~np.isfinite(val), np.inf, -val)
+    order = np.lexsort((np.arange(n), key_val, key_fail))
+    return order[: min(k, n)].astype(np.int64)
+
+
+def _collect_traces(idx, n_chosen, host, host_ex, setup_d, blowup_d, dtype, sharded, n_dev, *, dt, n_steps, model,
+                    law, compensated, every):
+    m = len(idx)
+    mp = -(-m // n_dev) * n_dev
+    pidx = np.concatenate([idx, np.repeat(idx[-1:], mp - m)])
+    p = jax.device_put(Params(**{f: jnp.asarray(v[pidx], dtype=dtype) for f, v in host.items()}), sharded)
+    ex = None if host_ex is None else jax.device_put(jax.tree.map(lambda x: jnp.asarray(x[pidx]), host_ex), sharded)
+    recs, status, fstep = _run_traces(p, ex, setup_d, blowup_d, dt=dt, n_steps=n_steps, model=model, law=law,
+                                      compensated=compensated, every=every)
+    recs = {k: np.array(v[:m]) for k, v in recs.items()}
+    status, fstep = np.asarray(status[:m]), np.asarray(fstep[:m])
+    ks = np.arange(n_steps // every + 1) * every
+    after = (status[:, None] != 0) & (ks[None, :] >= fstep[:, None])  # frozen after a failure: NaN
+    for k, v in recs.items():
+        mask = after.reshape(after.shape + (1,) * (v.ndim - 2))
+        recs[k] = np.where(mask, np.nan, v).astype(v.dtype)
+    out = {"t": (ks * dt).astype(np.float64), "sample_index": idx,
+           "selected_by": np.array(["chosen"] * n_chosen + ["worst"] * (m - n_chosen)),
+           "status": status.astype(np.int8), "fail_step": fstep.astype(np.int32)}
+    out.update(recs)
+    return out
+
+
+def run(spec, n: Optional[int], seed: int, *, base: Optional[Params] = None, **kw) -> Results:
+    """sample(spec, n, seed, base) then simulate_batch; the spec and seed go into the metadata."""
+    from .sampling import sample
+    from .spec import UncertaintySpec
+
+    spec = spec.validate() if isinstance(spec, UncertaintySpec) else UncertaintySpec.from_dict(spec)
+    batch = sample(spec, n, seed, base, reference=kw.get("reference"))
+    meta = dict(kw.pop("meta", None) or {})
+    meta.update({"seed": int(seed), "spec": spec.to_dict(), "design": spec.design})
+    return simulate_batch(batch, meta=meta, **kw)

@@ -1,0 +1,284 @@
+"""Sampling designs and ``sample(spec, n, seed)``: NumPy only, float64, deterministic in the seed.
+
+Every design first makes points u in [0, 1)^d (d = the spec's drawn dimensions), then maps
+each column through its distribution's inverse CDF, so random, Latin hypercube and Sobol
+draws share one code path:
+
+- random: i.i.d. uniforms from ``numpy.random.default_rng(seed)``, drawn row by row, so the
+  first m rows of an n-sample draw equal an m-sample draw with the same seed.
+- lhs: Latin hypercube, one random permutation of the n strata per dimension, a uniform
+  position inside each stratum (McKay, Beckman & Conover 1979).
+- sobol: the Sobol sequence (Joe & Kuo direction numbers, Gray-code order, 32 bits) with a
+  random linear matrix scramble and a digital shift (Matousek 1998), which keeps every
+  (t, m, s)-net property: for n = 2^m each 1-D projection has exactly one point in each of
+  the n intervals [k/n, (k+1)/n). Point i depends only on i and the seed.
+- grid: full factorial; uniform / loguniform levels include both ends; normal and
+  truncnormal levels are the quantiles (k + 1/2)/L; a choice's levels are its values.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import numpy as np
+
+from ..params import VECTOR_FIELDS, Params, field_names
+from ..reference import make_reference
+from . import _sobol_table
+from .spec import Dist, UncertaintySpec
+
+# --- inverse CDFs ----------------------------------------------------------------------------
+
+# Acklam's rational approximation of the standard normal quantile (relative error < 1.2e-9).
+_A = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02,
+      -3.066479806614716e01, 2.506628277459239e00)
+_B = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01,
+      -1.328068155288572e01)
+_C = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00,
+      4.374664141464968e00, 2.938163982698783e00)
+_D = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
+
+
+def ndtri(p: np.ndarray) -> np.ndarray:
+    """Standard normal quantile Phi^{-1}(p) for p in (0, 1) (0 -> -inf, 1 -> +inf)."""
+    p = np.asarray(p, dtype=np.float64)
+    x = np.empty_like(p)
+    lo, hi = 0.02425, 1 - 0.02425
+    m = (p > lo) & (p < hi)
+    q = p[m] - 0.5
+    r = q * q
+    x[m] = ((((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r + _A[5]) * q) / (
+        ((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r + _B[4]) * r + 1
+    )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for mask, sign, pp in ((p <= lo, 1.0, p), (p >= hi, -1.0, 1 - p)):
+            qq = np.sqrt(-2 * np.log(pp[mask]))
+            x[mask] = sign * (((((_C[0] * qq + _C[1]) * qq + _C[2]) * qq + _C[3]) * qq + _C[4]) * qq + _C[5]) / (
+                (((_D[0] * qq + _D[1]) * qq + _D[2]) * qq + _D[3]) * qq + 1
+            )
+    return x
+
+
+def _ncdf(x: float) -> float:
+    return 0.5 * math.erfc(-x / math.sqrt(2.0))
+
+
+def transform(dist: Dist, u: np.ndarray) -> np.ndarray:
+    """Map uniforms u in [0, 1) through the inverse CDF of ``dist`` (float64)."""
+    u = np.asarray(u, dtype=np.float64)
+    # keep u strictly inside (0, 1) for the unbounded quantiles
+    eps = 2.0**-53
+    k = dist.kind
+    if k == "fixed":
+        return np.full(u.shape, dist.value)
+    if k == "uniform":
+        return np.minimum(dist.low + (dist.high - dist.low) * u, dist.high)
+    if k == "loguniform":
+        a, b = math.log(dist.low), math.log(dist.high)
+        return np.clip(np.exp(a + (b - a) * u), dist.low, dist.high)
+    if k == "normal":
+        return dist.mean + dist.std * ndtri(np.clip(u, eps, 1 - eps))
+    if k == "truncnormal":
+        a = (dist.low - dist.mean) / dist.std
+        b = (dist.high - dist.mean) / dist.std
+        flip = a > 0  # both bounds in the upper tail: sample the mirror image for accuracy
+        if flip:
+            a, b, u = -b, -a, 1.0 - u
+        fa, fb = _ncdf(a), _ncdf(b)
+        z = ndtri(np.clip(fa + (fb - fa) * u, max(fa, 1e-300), fb))
+        z = np.clip(z, a, b)
+        if flip:
+            z = -z
+        return np.clip(dist.mean + dist.std * z, dist.low, dist.high)
+    if k == "choice":
+        vals = np.asarray(dist.values, dtype=np.float64)
+        idx = np.minimum((u * len(vals)).astype(np.int64), len(vals) - 1)
+        return vals[idx]
+    raise ValueError(f"unknown distribution kind {k!r}")
+
+
+def grid_levels(dist: Dist, points: int) -> np.ndarray:
+    """The levels of one dimension in a full-factorial design."""
+    k = dist.kind
+    L = dist.points or points
+    if k == "fixed":
+        return np.array([dist.value])
+    if k == "choice":
+        return np.asarray(dist.values, dtype=np.float64)
+    if k == "uniform":
+        return np.linspace(dist.low, dist.high, L) if L > 1 else np.array([(dist.low + dist.high) / 2])
+    if k == "loguniform":
+        return np.geomspace(dist.low, dist.high, L) if L > 1 else np.array([math.sqrt(dist.low * dist.high)])
+    return transform(dist, (np.arange(L) + 0.5) / L)
+
+
+# --- point sets in [0, 1)^d ------------------------------------------------------------------
+
+SOBOL_BITS = 32
+SOBOL_MAX_DIM = len(_sobol_table.POLY)
+
+
+def sobol_directions(d: int, bits: int = SOBOL_BITS) -> np.ndarray:
+    """Direction integers v[j, k] (d, bits), uint64, MSB-first: v_k = m_k << (bits - k)."""
+    if d > SOBOL_MAX_DIM:
+        raise ValueError(f"the Sobol design supports at most {SOBOL_MAX_DIM} drawn dimensions, got {d}")
+    v = np.zeros((d, bits), dtype=np.uint64)
+    for j in range(d):
+        if j == 0:
+            m = [1] * bits
+        else:
+            poly = _sobol_table.POLY[j]
+            s = poly.bit_length() - 1
+            m = list(_sobol_table.MINIT[j][:s])
+            for k in range(s, bits):  # m_k = 2^s m_{k-s} ^ m_{k-s} ^ sum_i a_i 2^i m_{k-i}
+                new = m[k - s] ^ (m[k - s] << s)
+                for i in range(1, s):
+                    if (poly >> (s - i)) & 1:
+                        new ^= m[k - i] << i
+                m.append(new)
+        for k in range(bits):
+            v[j, k] = np.uint64(m[k]) << np.uint64(bits - 1 - k)
+    return v
+
+
+def _scramble_directions(v: np.ndarray, rng: np.random.Generator, bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """Linear matrix scramble: digits y = L x (mod 2), L random lower-triangular, unit diagonal;
+    plus a random digital shift. Returns (scrambled directions, shift)."""
+    d = v.shape[0]
+    L = np.tril(rng.integers(0, 2, size=(d, bits, bits), dtype=np.uint8), -1)
+    L[:, np.arange(bits), np.arange(bits)] = 1
+    shifts = np.arange(bits - 1, -1, -1, dtype=np.uint64)  # digit r (weight 2^-(r+1)) is bit bits-1-r
+    digits = ((v[:, :, None] >> shifts[None, None, :]) & np.uint64(1)).astype(np.uint8)  # (d, k, r)
+    ydig = (np.einsum("jrc,jkc->jkr", L.astype(np.int64), digits.astype(np.int64)) & 1).astype(np.uint64)
+    vs = np.sum(ydig << shifts[None, None, :], axis=-1, dtype=np.uint64)
+    shift = rng.integers(0, 2**bits, size=d, dtype=np.uint64)
+    return vs, shift
+
+
+def sobol_points(n: int, d: int, seed: Optional[int], *, scramble: bool = True, start: int = 0) -> np.ndarray:
+    """Points start .. start + n - 1 of the (scrambled) Sobol sequence, (n, d) float64 in [0, 1).
+    Gray-code order, as SciPy's qmc.Sobol (the unscrambled points equal SciPy's)."""
+    bits = SOBOL_BITS
+    if start + n > 2**bits:
+        raise ValueError(f"the Sobol design supports at most 2^{bits} points, got {start + n}")
+    v = sobol_directions(d, bits)
+    shift = np.zeros(d, dtype=np.uint64)
+    if scramble:
+        v, shift = _scramble_directions(v, np.random.default_rng(seed), bits)
+    i = np.arange(start, start + n, dtype=np.uint64)
+    g = i ^ (i >> np.uint64(1))
+    x = np.broadcast_to(shift, (n, d)).copy()
+    for k in range(bits):
+        bit = ((g >> np.uint64(k)) & np.uint64(1)).astype(bool)
+        if bit.any():
+            x[bit] ^= v[None, :, k]
+    return x.astype(np.float64) / float(2**bits)
+
+
+def lhs_points(n: int, d: int, seed: Optional[int]) -> np.ndarray:
+    """Latin hypercube (n, d): column j = (perm_j + U) / n, a fresh permutation per column."""
+    rng = np.random.default_rng(seed)
+    perms = np.argsort(rng.random((d, n)), axis=1).T.astype(np.float64)  # (n, d)
+    return (perms + rng.random((n, d))) / n
+
+
+def random_points(n: int, d: int, seed: Optional[int]) -> np.ndarray:
+    return np.random.default_rng(seed).random((n, d))
+
+
+# --- sample ----------------------------------------------------------------------------------
+
+
+def _check_seed(seed):
+    if seed is None:
+        raise ValueError("seed must be an int >= 0 (a run must be reproducible from its seed), got None")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+    return int(seed)
+
+
+def grid_size(spec: UncertaintySpec) -> int:
+    spec = UncertaintySpec.from_dict(spec) if not isinstance(spec, UncertaintySpec) else spec.validate()
+    return int(np.prod([len(grid_levels(dd, spec.grid_points)) for _, _, dd in spec.dimensions()], dtype=np.int64))
+
+
+def unit_points(spec: UncertaintySpec, n: int, seed: int) -> np.ndarray:
+    """The design's points in [0, 1)^d before the inverse CDFs (not used by ``grid``)."""
+    d = len(spec.dimensions())
+    if spec.design == "random":
+        return random_points(n, d, seed)
+    if spec.design == "lhs":
+        return lhs_points(n, d, seed)
+    if spec.design == "sobol":
+        return sobol_points(n, d, seed)
+    raise ValueError(f"design {spec.design!r} has no unit points")
+
+
+def sample(spec, n: Optional[int], seed: int, base: Optional[Params] = None, *, reference=None) -> Params:
+    """A Params batch of n samples (leading axis n on every leaf; NumPy float64 leaves; the
+    fields the spec does not touch are read-only broadcast views of the base value).
+
+    spec: an UncertaintySpec or its dict form (validated). n: sample count (for design
+    ``grid``, None or exactly the grid's size). seed: int >= 0; the same seed gives the same
+    samples. base: the Params whose values the undrawn fields keep (default: the paper values).
+    reference: the reference (None = the paper's helix, a dict, or an object) used by
+    p0_mode / v0_mode = "relative" (p0 = p_r(0) + draw, v0 = dp_r(0) + draw).
+    """
+    spec = spec.validate() if isinstance(spec, UncertaintySpec) else UncertaintySpec.from_dict(spec)
+    seed = _check_seed(seed)
+    dims = spec.dimensions()
+    if spec.design == "grid":
+        levels = [grid_levels(dd, spec.grid_points) for _, _, dd in dims]
+        size = int(np.prod([len(lv) for lv in levels], dtype=np.int64))
+        if n is None:
+            n = size
+        if n != size:
+            shape = " x ".join(str(len(lv)) for lv in levels) or "1"
+            raise ValueError(f"n must equal the grid's size {size} ({shape} levels) for design 'grid', got {n}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be an int >= 1, got {n!r}")
+    n = int(n)
+    base = Params() if base is None else base  # the paper values, in float64
+    cols: dict[str, np.ndarray] = {}
+    for f in field_names():
+        v = np.asarray(getattr(base, f), dtype=np.float64)
+        target = (n, 3) if f in VECTOR_FIELDS else (n,)
+        if v.shape not in ((), (3,)) and v.shape != target:
+            raise ValueError(f"base.{f} must be unbatched (shape () or (3,)), got shape {v.shape}")
+        cols[f] = np.broadcast_to(v, target)  # read-only view: undrawn fields cost no memory
+    for name in spec.fields:  # fields the spec touches get their own array
+        cols[name] = np.array(cols[name], dtype=np.float64)
+    # fixed entries (including fixed axes) overwrite the base
+    for name, fs in spec.fields.items():
+        if fs.axes is not None:
+            for i, a in enumerate(fs.axes):
+                if a.is_fixed:
+                    cols[name][:, i] = a.value
+        elif fs.dist.is_fixed:
+            cols[name][...] = fs.dist.value
+    if dims:
+        if spec.design == "grid":
+            mesh = np.meshgrid(*levels, indexing="ij")
+            draws = [m.reshape(-1) for m in mesh]
+        else:
+            u = unit_points(spec, n, seed)
+            draws = [transform(dd, u[:, j]) for j, (_, _, dd) in enumerate(dims)]
+        for (name, axis, _), x in zip(dims, draws):
+            if name in VECTOR_FIELDS and axis is None:
+                cols[name][:] = x[:, None]
+            elif axis is None:
+                cols[name][:] = x
+            else:
+                cols[name][:, axis] = x
+    # relative initial conditions: the spec's entry (drawn or fixed) is an offset
+    pr = dpr = None
+    if any(getattr(spec, f"{f}_mode") == "relative" and f in spec.fields for f in ("p0", "v0")):
+        pr, dpr, _ = make_reference(reference)(0.0)
+    if spec.p0_mode == "relative" and "p0" in spec.fields:
+        cols["p0"] += np.asarray(pr, dtype=np.float64)
+    if spec.v0_mode == "relative" and "v0" in spec.fields:
+        cols["v0"] += np.asarray(dpr, dtype=np.float64)
+    if spec.psi0_mode == "relative" and "psi0" in spec.fields:
+        cols["psi0"] += float(np.asarray(base.psi0))
+    return Params(**cols)

@@ -1,0 +1,267 @@
+"""Report section of a Monte Carlo run (``quavjax.mc.simulate_batch`` Results).
+
+What it shows: outcome counts; the success rate (ok and max ||e1|| after the settling time
+within tol) with exact Clopper-Pearson intervals, and the rate as a function of tol;
+percentile envelopes of ||e1||(t) from the saved traces; metric histograms; max ||e1|| after
+settling against each drawn parameter; the worst samples with their parameters and traces.
+It reads the table and traces only; nothing is simulated here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import stats
+from ..mc.results import Results, summary
+from . import style
+from .section import Figure, Section, Table
+
+_HIST = (
+    ("max_e1_after", "max ‖e1‖ after settling [m]", True, 1.0),
+    ("rms_e1", "RMS ‖e1‖ [m]", True, 1.0),
+    ("settling_time", "settling time [s]", False, 1.0),
+    ("max_thrust", "max thrust u_p [N]", True, 1.0),
+    ("max_tilt", "max tilt of the input [deg]", False, 180.0 / math.pi),
+    ("time_uz_nonpos", "time with Uz ≤ 0 [s]", False, 1.0),
+)
+
+_IDENT = {"sample_index", "status", "fail_step", "fail_time"}
+
+_PARAM_UNITS = {"kappa1": "1/s", "kappa2": "1/s", "K": "kg/s", "m": "kg", "g": "m/s²", "p0": "m", "v0": "m/s",
+                "wind": "m/s²", "yaw": "rad", "thrust_max": "N", "tilt_max": "rad", "inertia": "kg m²"}
+
+
+def _param_label(col: str) -> str:
+    base = col.rsplit("_", 1)[0] if col[-2:] in ("_x", "_y", "_z") else col
+    u = _PARAM_UNITS.get(base)
+    return f"{col} [{u}]" if u else col
+
+
+def _drawn_columns(res: Results) -> list[str]:
+    """Parameter columns that vary across the batch."""
+    metrics = set(res.metric_names)
+    out = []
+    for k, v in res.table.items():
+        if k in metrics or k in _IDENT:
+            continue
+        v = np.asarray(v)
+        if v.dtype.kind != "f" or v.size == 0:
+            continue
+        fin = v[np.isfinite(v)]
+        if fin.size and np.ptp(fin) > 0:
+            out.append(k)
+    return out
+
+
+def _fmt(x) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    x = float(x)
+    if not math.isfinite(x):
+        return str(x)
+    return f"{x:.4g}"
+
+
+def _rate_row(what, mask, level):
+    r = stats.rate_with_ci(mask, level)
+    return r, [what, f"{r['k']}/{r['n']}", f"{r['rate']:.4f}", f"[{r['lo']:.4f}, {r['hi']:.4f}]",
+               "one-sided" if r["one_sided"] else "two-sided"]
+
+
+def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95, metric: str = "max_e1_after",
+            n_worst: int = 8) -> Section:
+    """One Section for the report: rates with Clopper-Pearson intervals, envelopes, histograms,
+    parameter scatter, worst samples. tol [m]: the tracking tolerance after the settling time."""
+    res = results
+    t = res.table
+    md = res.metadata
+    cfg = md.get("config", {})
+    n = res.n
+    ok = res.ok
+    counts = res.counts()
+    s = summary(res, tol=tol, metric=metric) if metric in t else summary(res, tol=None)
+    settle = md.get("settle_time")
+    figures, tables, verdicts = [], [], []
+
+    # --- rates with exact intervals
+    val = np.asarray(t[metric], dtype=np.float64) if metric in t else np.full(n, np.nan)
+    success = ok & np.isfinite(val) & (val <= tol)
+    rows = []
+    r_succ, row = _rate_row(f"success: ok and {metric} ≤ {tol:g} m", success, level)
+    rows.append(row)
+    r_div, row = _rate_row("diverged (|state| > blow-up)", t["status"] == 1, level)
+    rows.append(row)
+    r_nf, row = _rate_row("non-finite", t["status"] == 2, level)
+    rows.append(row)
+    tables.append(Table(caption=f"Outcome rates with exact Clopper-Pearson {100 * level:g} % intervals "
+                                f"(one-sided when 0 or all samples count).",
+                        columns=["outcome", "k/n", "rate", f"{100 * level:g} % CI", "interval"], rows=rows))
+    verdicts.append(
+        f"Tracking within {tol:g} m after t = {_fmt(settle)} s: "
+        + stats.describe_rate(r_succ, "samples") + "."
+    )
+    if counts["diverged"] or counts["non_finite"]:
+        verdicts.append(f"{counts['diverged']} diverged and {counts['non_finite']} non-finite samples of {n} "
+                        "(kept in the table, left out of the statistics).")
+    else:
+        verdicts.append(f"No sample diverged: {stats.describe_rate(r_div, 'diverged')}.")
+
+    # success rate against the tolerance, with pointwise CP bands
+    if np.isfinite(val[ok]).any():
+        fig, ax = style.figure("full")
+        v_ok = val[ok & np.isfinite(val)]
+        lo_t = max(np.min(v_ok) * 0.8, 1e-6)
+        hi_t = max(np.max(v_ok) * 1.25, lo_t * 10)
+        tols = np.geomspace(lo_t, hi_t, 60)
+        ks = np.array([(ok & np.isfinite(val) & (val <= x)).sum() for x in tols])
+        band = np.array([stats.clopper_pearson(int(k), n, level, alternative="two-sided") for k in ks])
+        ax.fill_between(tols, band[:, 0], band[:, 1], alpha=0.25, label=f"{100 * level:g} % Clopper-Pearson band")
+        ax.plot(tols, ks / n, label="success rate")
+        ax.axvline(tol, color="k", ls="--", lw=1, label=f"tol = {tol:g} m")
+        ax.set_xscale("log")
+        ax.set_xlabel(f"tolerance on {metric} [m]")
+        ax.set_ylabel("fraction of all samples")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(f"Success rate against the tolerance (N = {n}, after t = {_fmt(settle)} s)")
+        ax.legend(loc="lower right")
+        figures.append(Figure(style.save(fig, outdir, "mc_success_vs_tol.png"),
+                              f"Fraction of the {n} samples that are ok and keep max ‖e1‖ after t = {_fmt(settle)} s "
+                              f"below the tolerance, with pointwise exact {100 * level:g} % intervals."))
+
+    # --- envelopes of ||e1||(t) from the chosen traces
+    tr = res.traces
+    if tr is not None and "e1_norm" in tr:
+        sel = np.asarray(tr["selected_by"]) == "chosen"
+        if sel.sum() >= 2:
+            e = np.asarray(tr["e1_norm"], dtype=np.float64)[sel]
+            tt = np.asarray(tr["t"])
+            fig, ax = style.figure("full")
+            with np.errstate(all="ignore"):
+                cnt = np.sum(np.isfinite(e), axis=0)
+                pct = {q: np.nanpercentile(np.where(np.isfinite(e), e, np.nan), q, axis=0) for q in (5, 25, 50, 75, 95)}
+                mx = np.nanmax(np.where(np.isfinite(e), e, np.nan), axis=0)
+            ax.fill_between(tt, pct[5], pct[95], alpha=0.2, color=style.COLORS[0], label="5–95 %")
+            ax.fill_between(tt, pct[25], pct[75], alpha=0.35, color=style.COLORS[0], label="25–75 %")
+            ax.plot(tt, pct[50], color=style.COLORS[0], label="median")
+            ax.plot(tt, mx, color=style.COLORS[1], lw=1, label="max")
+            ax.axhline(tol, color="k", ls="--", lw=1, label=f"tol = {tol:g} m")
+            if settle is not None:
+                ax.axvline(settle, color="gray", ls=":", lw=1, label=f"settling time {settle:g} s")
+            ax.set_yscale("log")
+            ax.set_xlabel("time t [s]")
+            ax.set_ylabel("‖e1(t)‖ [m]")
+            ax.set_title(f"Tracking-error envelope over {int(sel.sum())} traced samples")
+            ax.legend(loc="upper right", ncol=2)
+            figures.append(Figure(style.save(fig, outdir, "mc_envelope.png"),
+                                  f"Percentile envelopes of ‖e1(t)‖ over {int(sel.sum())} evenly spaced samples "
+                                  f"(at least {int(cnt.min())} finite values at every time; a failed sample's "
+                                  "trace stops at its failure)."))
+
+    # --- histograms
+    present = [h for h in _HIST if h[0] in t]
+    if present:
+        ncol = 3
+        nrow = -(-len(present) // ncol)
+        fig, axes = style.figure((style.PAGE_WIDTH, 2.3 * nrow), nrow, ncol)
+        axes = np.atleast_1d(axes).reshape(-1)
+        for ax, (k, label, logx, scale) in zip(axes, present):
+            v = np.asarray(t[k], dtype=np.float64)[ok] * scale
+            v = v[np.isfinite(v)]
+            n_inf = int(ok.sum() - v.size)
+            if v.size == 0:
+                ax.text(0.5, 0.5, "no finite values", ha="center", va="center", transform=ax.transAxes)
+            else:
+                if logx and v.min() > 0 and v.max() / v.min() > 20:
+                    bins = np.geomspace(v.min(), v.max(), 30)
+                    ax.set_xscale("log")
+                else:
+                    bins = 30
+                ax.hist(v, bins=bins, color=style.COLORS[0], alpha=0.85)
+            if k == "max_e1_after":
+                ax.axvline(tol, color="k", ls="--", lw=1)
+            ax.set_xlabel(label + (f" ({n_inf} {'not settled' if k == 'settling_time' else 'not finite'})" if n_inf else ""))
+            ax.set_ylabel("samples")
+        for ax in axes[len(present):]:
+            ax.set_visible(False)
+        figures.append(Figure(style.save(fig, outdir, "mc_histograms.png"),
+                              f"Metric histograms over the {int(ok.sum())} ok samples (failed samples left out; "
+                              "a settling time of inf = not settled within the horizon is not drawn)."))
+
+    # --- metric against each drawn parameter
+    drawn = _drawn_columns(res)
+    if drawn and metric in t:
+        show = drawn[:6]
+        ncol = min(3, len(show))
+        nrow = -(-len(show) // ncol)
+        fig, axes = style.figure((style.PAGE_WIDTH, 2.3 * nrow), nrow, ncol)
+        axes = np.atleast_1d(axes).reshape(-1)
+        fin = ok & np.isfinite(val)
+        for ax, k in zip(axes, show):
+            x = np.asarray(t[k], dtype=np.float64)
+            ax.scatter(x[fin & success], val[fin & success], s=4, color=style.COLORS[2], label="success", rasterized=True)
+            ax.scatter(x[fin & ~success], val[fin & ~success], s=4, color=style.COLORS[1], label="outside tol",
+                       rasterized=True)
+            if (~ok).any():
+                ymin = 0.6 * np.nanmin(val[fin]) if fin.any() else 1e-3
+                ax.scatter(x[~ok], np.full((~ok).sum(), ymin), marker="x", s=12, color="k", label="failed")
+            ax.axhline(tol, color="k", ls="--", lw=1)
+            ax.set_yscale("log")
+            ax.set_xlabel(_param_label(k))
+            ax.set_ylabel(f"{metric} [m]")
+        for ax in axes[len(show):]:
+            ax.set_visible(False)
+        axes[0].legend(loc="best", markerscale=2)
+        figures.append(Figure(style.save(fig, outdir, "mc_vs_params.png"),
+                              f"{metric} against each drawn parameter (first {len(show)} of {len(drawn)}); "
+                              f"dashed: tol = {tol:g} m; crosses: failed samples (drawn at the bottom)."))
+
+    # --- worst samples
+    failed = ~ok
+    key_fail = np.where(failed, t["fail_step"].astype(np.float64), np.inf)
+    key_val = np.where(failed | ~np.isfinite(val), np.inf, -val)
+    order = np.lexsort((np.arange(n), key_val, key_fail))[: min(n_worst, n)]
+    cols = ["sample", "status", metric] + drawn[:6]
+    wrows = []
+    names = {0: "ok", 1: "diverged", 2: "non-finite"}
+    for i in order:
+        st = int(t["status"][i])
+        stxt = names.get(st, str(st)) + (f" at t = {_fmt(t['fail_time'][i])} s" if st else "")
+        wrows.append([int(t["sample_index"][i]), stxt, _fmt(val[i])] + [_fmt(t[k][i]) for k in drawn[:6]])
+    tables.append(Table(caption=f"The {len(order)} worst samples: failed first, then largest {metric}.",
+                        columns=cols, rows=wrows))
+    if tr is not None and "e1_norm" in tr:
+        wsel = np.asarray(tr["selected_by"]) == "worst"
+        if wsel.any():
+            fig, ax = style.figure("full")
+            tt = np.asarray(tr["t"])
+            for j, i in enumerate(np.nonzero(wsel)[0][:8]):
+                ax.plot(tt, np.asarray(tr["e1_norm"][i], dtype=np.float64), lw=1,
+                        color=style.COLORS[j % len(style.COLORS)], label=f"sample {int(tr['sample_index'][i])}")
+            ax.axhline(tol, color="k", ls="--", lw=1, label=f"tol = {tol:g} m")
+            ax.set_yscale("log")
+            ax.set_xlabel("time t [s]")
+            ax.set_ylabel("‖e1(t)‖ [m]")
+            ax.set_title("Worst samples")
+            ax.legend(loc="upper right", ncol=3, fontsize=7.5)
+            figures.append(Figure(style.save(fig, outdir, "mc_worst.png"),
+                                  "‖e1(t)‖ of the worst samples (their parameters in the table); a failed "
+                                  "sample's curve ends at its failure."))
+
+    text = (
+        f"{n} closed-loop runs ({cfg.get('model', '?')} model, {cfg.get('law', '?')} law, RK4 dt = "
+        f"{_fmt(cfg.get('dt'))} s over {_fmt(cfg.get('t_final'))} s, {cfg.get('dtype', '?')}"
+        + "".join(f", {k} {md['meta'][k]}" for k in ("design", "seed") if k in md.get("meta", {}))
+        + f"): {counts['ok']} ok, {counts['diverged']} diverged, {counts['non_finite']} non-finite. "
+        "Statistics are over ok samples with finite values; rates are over all samples."
+    )
+    data = {"counts": counts, "success": s.get("success"), "rates": {"success": r_succ, "diverged": r_div,
+                                                                      "non_finite": r_nf},
+            "tol": tol, "settle_time": settle, "drawn": drawn,
+            "metrics": {k: {"count": v["count"], "mean": v["mean"], "p50": v["percentiles"].get("p50"),
+                            "p95": v["percentiles"].get("p95"), "max": v["max"]} for k, v in s["metrics"].items()}}
+    return Section(key="monte_carlo", title="Monte Carlo robustness", text=text, figures=figures, tables=tables,
+                   verdicts=verdicts, data=data)
