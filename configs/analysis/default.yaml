@@ -1,0 +1,12 @@
+# Options of each analysis, passed as keyword arguments to its producer, or to its report
+# section when that is the one taking them (see quavjax/app/experiments.py); an option
+# neither takes is refused before anything runs. Add others with +analysis.NAME.KEY=VALUE.
+paper: {}
+nominal: {}
+robustness:
+  tol: 0.05            # [m] tracking tolerance on max ||e1|| after the settling time
+  level: 0.95          # confidence level of the Clopper-Pearson intervals
+  n_worst: 8           # worst samples listed with their parameters
+bound_check: {}
+gain_conditions: {}
+claims: {}

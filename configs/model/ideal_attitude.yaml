@@ -1,0 +1,1 @@
+name: ideal_attitude

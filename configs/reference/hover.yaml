@@ -1,0 +1,2 @@
+kind: hover
+point: [0.0, 0.0, 1.0]

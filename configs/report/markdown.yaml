@@ -1,0 +1,2 @@
+title: null
+formats: [md, json]

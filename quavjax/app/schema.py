@@ -1,0 +1,384 @@
+"""Structured-config schema of the quavjax app, and its validation.
+
+The schema gives Hydra types (a wrong type or an unknown key fails at composition with a
+message naming the key). ``validate`` adds the range checks and turns the composed
+``DictConfig`` into plain Python (``OmegaConf.to_object``) once, at the boundary: nothing
+below the app ever sees a DictConfig.
+
+The ``params`` node is generated from ``quavjax.params.Params`` (its field names and
+defaults), so a field added there is a config key here without any edit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import field
+from typing import Any, Dict, List, Optional
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A bad configuration value: the message names the key and the allowed range."""
+
+
+# ----------------------------------------------------------------------------- params
+
+
+def _params_schema():
+    from quavjax.params import VECTOR_FIELDS, Params
+
+    fields = []
+    for f in dataclasses.fields(Params):
+        if f.default is not dataclasses.MISSING:
+            d = f.default
+        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            d = f.default_factory()  # type: ignore[misc]
+        else:
+            d = MISSING
+        if f.name in VECTOR_FIELDS or isinstance(d, (tuple, list)):
+            vals = [float(x) for x in d]
+            fields.append((f.name, List[float], field(default_factory=lambda v=vals: list(v))))
+        elif isinstance(d, bool):
+            fields.append((f.name, bool, field(default=d)))
+        elif isinstance(d, (int, float)):
+            fields.append((f.name, float, field(default=float(d))))
+        else:  # arrays or anything else a later field may hold: untyped, checked in validate
+            try:
+                import numpy as np
+
+                val = np.asarray(d).tolist()
+            except Exception:  # pragma: no cover
+                val = d
+            fields.append((f.name, Any, field(default_factory=lambda v=val: v)))
+    return dataclasses.make_dataclass("ParamsCfg", fields)
+
+
+ParamsCfg = _params_schema()
+
+
+# ----------------------------------------------------------------------------- groups
+
+
+@dataclasses.dataclass
+class IntegratorCfg:
+    method: str = "rk4"  # fixed-step RK4 (the core integrator)
+    dt: float = 5e-3  # [s]
+    t_final: float = 20.0  # [s]
+    save_dt: float = 0.02  # [s] spacing of saved trace points (the same times whatever dt)
+    compensated: bool = False  # Kahan-compensated state update
+
+
+@dataclasses.dataclass
+class ModelCfg:
+    name: str = "intermediary"
+
+
+@dataclasses.dataclass
+class LawCfg:
+    name: str = "scalar"
+
+
+@dataclasses.dataclass
+class BasisCfg:
+    kind: str = "diagonal"  # diagonal (the paper's) or grid
+    count: int = 16  # diagonal: number of centres
+    per_axis: int = 2  # grid: points per input axis (per_axis**6 centres)
+    low: float = -9.0
+    high: float = 9.0
+    width: float = 1.0
+
+
+@dataclasses.dataclass
+class McCfg:
+    n_samples: int = 1000
+    seed: int = 0
+    chunk_size: Optional[int] = None
+    save_traces: int = 8  # decimated traces of this many evenly spaced samples
+    worst_traces: int = 4  # and of the k worst samples (re-simulated after the run)
+    out_dir: Optional[str] = None  # chunk store: each finished chunk written atomically; a rerun
+    #                                with the same inputs resumes from it (nothing recomputed)
+
+
+@dataclasses.dataclass
+class JaxCfg:
+    cache: bool = True  # persistent compilation cache
+    cache_dir: Optional[str] = None  # default: $QUAVJAX_CACHE_DIR or ~/.cache/quavjax/jax
+    cache_min_compile_secs: float = 0.0
+    host_device_count: Optional[int] = None  # CPU: split the host into N devices (first job fixes it)
+    platform: Optional[str] = None  # cpu, gpu, tpu (None: JAX's choice)
+    xla_flags: str = ""  # appended to XLA_FLAGS before JAX starts
+    fast_cpu_flags: bool = True  # quavjax._xla's CPU settings when XLA_FLAGS is not set by the user
+
+
+@dataclasses.dataclass
+class ReportCfg:
+    title: Optional[str] = None
+    formats: List[str] = field(default_factory=lambda: ["html", "md", "json"])
+
+
+@dataclasses.dataclass
+class QuavjaxConfig:
+    name: str = "paper"  # experiment name (set by experiment=...)
+    description: str = ""
+    analyses: List[str] = field(default_factory=lambda: ["paper"])
+    precision: str = "float32"  # float32 or float64 (turns on x64 before any array exists)
+    progress: bool = True
+    params: ParamsCfg = field(default_factory=ParamsCfg)  # type: ignore[valid-type]
+    integrator: IntegratorCfg = field(default_factory=IntegratorCfg)
+    model: ModelCfg = field(default_factory=ModelCfg)
+    law: LawCfg = field(default_factory=LawCfg)
+    reference: Dict[str, Any] = field(default_factory=dict)
+    basis: BasisCfg = field(default_factory=BasisCfg)
+    uncertainty: Dict[str, Any] = field(default_factory=dict)
+    mc: McCfg = field(default_factory=McCfg)
+    analysis: Dict[str, Any] = field(default_factory=dict)
+    report: ReportCfg = field(default_factory=ReportCfg)
+    jax: JaxCfg = field(default_factory=JaxCfg)
+
+
+_registered = False
+
+
+def register() -> None:
+    """Put the schema into Hydra's ConfigStore (idempotent) as ``quavjax_schema``."""
+    global _registered
+    if _registered:
+        return
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="quavjax_schema", node=QuavjaxConfig)
+    _registered = True
+
+
+# ----------------------------------------------------------------------------- validation
+
+# (field, lower bound, inclusive?) for the known Params fields; other fields: finite.
+_POSITIVE = {"kappa1", "kappa2", "gamma", "m", "g", "Gamma"}
+_NONNEG = {"beta", "sigma"}
+_POSITIVE_OR_INF = {"thrust_max", "tilt_max"}
+
+PRECISIONS = ("float32", "float64")
+INTEGRATORS = ("rk4",)
+FORMATS = ("html", "md", "json")
+
+
+def _num(key, v):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{key} must be a number, got {v!r}")
+    return float(v)
+
+
+def _infinite_default(name: str, x: float) -> bool:
+    """A field whose default is +-inf ("no limit") may be set to the same infinity."""
+    from quavjax.params import Params
+
+    d = getattr(Params(), name, 0.0)
+    try:
+        d = float(d)
+    except (TypeError, ValueError):
+        return False
+    return math.isinf(d) and math.copysign(1, d) == math.copysign(1, x)
+
+
+def _check_params(p: dict) -> dict:
+    from quavjax.params import VECTOR_FIELDS, field_names
+
+    names = field_names()
+    unknown = sorted(set(p) - set(names))
+    if unknown:
+        raise ConfigError(f"params.{unknown[0]} is not a parameter; parameters are: {', '.join(names)}")
+    out = {}
+    for k, v in p.items():
+        key = f"params.{k}"
+        if k in VECTOR_FIELDS:
+            if not isinstance(v, (list, tuple)) or len(v) != 3:
+                raise ConfigError(f"{key} must be a list of 3 numbers, got {v!r}")
+            vals = [_num(f"{key}[{i}]", x) for i, x in enumerate(v)]
+            for i, x in enumerate(vals):
+                if not math.isfinite(x):
+                    raise ConfigError(f"{key}[{i}] must be finite, got {x}")
+            out[k] = vals
+            continue
+        if isinstance(v, (list, tuple)):  # a non-scalar field someone added: finite numbers
+            import numpy as np
+
+            arr = np.asarray(v, dtype=float)
+            if not np.all(np.isfinite(arr)):
+                raise ConfigError(f"{key} must hold finite numbers, got {v!r}")
+            out[k] = v
+            continue
+        x = _num(key, v)
+        if math.isnan(x):
+            raise ConfigError(f"{key} must be a number, got nan")
+        if k in _POSITIVE and not (x > 0 and math.isfinite(x)):
+            raise ConfigError(f"{key} must be a finite number > 0, got {x}")
+        elif k in _NONNEG and not (x >= 0 and math.isfinite(x)):
+            raise ConfigError(f"{key} must be a finite number >= 0, got {x}")
+        elif k in _POSITIVE_OR_INF and not x > 0:
+            raise ConfigError(f"{key} must be > 0 (inf for no limit), got {x}")
+        elif not math.isfinite(x) and k not in _POSITIVE_OR_INF and not _infinite_default(k, x):
+            raise ConfigError(f"{key} must be finite, got {x}")
+        out[k] = x
+    return out
+
+
+def _check_integrator(d: dict) -> dict:
+    if d["method"] not in INTEGRATORS:
+        raise ConfigError(f"integrator.method must be one of {list(INTEGRATORS)}, got {d['method']!r}")
+    dt, tf = _num("integrator.dt", d["dt"]), _num("integrator.t_final", d["t_final"])
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ConfigError(f"integrator.dt must be a finite number > 0 [s], got {dt}")
+    if not (tf > 0 and math.isfinite(tf)):
+        raise ConfigError(f"integrator.t_final must be a finite number > 0 [s], got {tf}")
+    if dt > tf:
+        raise ConfigError(f"integrator.dt ({dt}) must not exceed integrator.t_final ({tf})")
+    n = round(tf / dt)
+    if abs(n * dt - tf) > 1e-9 * max(1.0, tf):
+        raise ConfigError(f"integrator.t_final ({tf}) must be a whole number of steps of integrator.dt ({dt})")
+    sdt = _num("integrator.save_dt", d["save_dt"])
+    if not (sdt > 0 and math.isfinite(sdt)):
+        raise ConfigError(f"integrator.save_dt must be a finite number > 0 [s], got {sdt}")
+    # steps between saved points: save_dt / dt, lowered to a divisor of the step count
+    want = max(1, min(n, round(sdt / dt)))
+    se = max(k for k in range(1, want + 1) if n % k == 0)
+    return {**d, "dt": dt, "t_final": tf, "save_every": int(se), "n_steps": int(n)}
+
+
+def _check_basis(d: dict) -> dict:
+    if d["kind"] not in ("diagonal", "grid"):
+        raise ConfigError(f"basis.kind must be 'diagonal' or 'grid', got {d['kind']!r}")
+    if not (d["width"] > 0 and math.isfinite(d["width"])):
+        raise ConfigError(f"basis.width must be a finite number > 0, got {d['width']}")
+    if not d["low"] <= d["high"]:
+        raise ConfigError(f"basis.low ({d['low']}) must be <= basis.high ({d['high']}): empty range")
+    if d["kind"] == "diagonal" and d["count"] < 1:
+        raise ConfigError(f"basis.count must be >= 1, got {d['count']}")
+    if d["kind"] == "grid" and not 1 <= d["per_axis"] <= 6:
+        raise ConfigError(f"basis.per_axis must be in [1, 6] (per_axis**6 centres), got {d['per_axis']}")
+    return d
+
+
+def _check_reference(d: dict) -> dict:
+    from quavjax import reference as refmod
+
+    d = dict(d)
+    kind = d.get("kind", "helix")
+    if kind not in refmod.KINDS:
+        raise ConfigError(f"reference.kind must be one of {sorted(refmod.KINDS)}, got {kind!r}")
+    fields = refmod.KINDS[kind]._fields
+    for k, v in d.items():
+        if k == "kind":
+            continue
+        if k not in fields:
+            raise ConfigError(f"reference.{k} is not a field of the {kind!r} reference; fields: {', '.join(fields)}")
+        if isinstance(v, (list, tuple)):
+            if len(v) != 3:
+                raise ConfigError(f"reference.{k} must be a list of 3 numbers, got {v!r}")
+            for i, x in enumerate(v):
+                if not math.isfinite(_num(f"reference.{k}[{i}]", x)):
+                    raise ConfigError(f"reference.{k}[{i}] must be finite")
+        elif not math.isfinite(_num(f"reference.{k}", v)):
+            raise ConfigError(f"reference.{k} must be finite, got {v}")
+    if kind == "step" and "tau" in d and not d["tau"] > 0:
+        raise ConfigError(f"reference.tau must be > 0, got {d['tau']}")
+    if kind in ("helix", "figure8") and "omega" in d and not d["omega"] > 0:
+        raise ConfigError(f"reference.omega must be > 0, got {d['omega']}")
+    return d
+
+
+def _check_mc(d: dict) -> dict:
+    if d["n_samples"] < 1:
+        raise ConfigError(f"mc.n_samples must be >= 1, got {d['n_samples']}")
+    if d["seed"] < 0:
+        raise ConfigError(f"mc.seed must be >= 0, got {d['seed']}")
+    if d["chunk_size"] is not None and d["chunk_size"] < 1:
+        raise ConfigError(f"mc.chunk_size must be >= 1 or null, got {d['chunk_size']}")
+    if d["save_traces"] < 0:
+        raise ConfigError(f"mc.save_traces must be >= 0, got {d['save_traces']}")
+    if d["worst_traces"] < 0:
+        raise ConfigError(f"mc.worst_traces must be >= 0, got {d['worst_traces']}")
+    return d
+
+
+def _check_jax(d: dict) -> dict:
+    n = d["host_device_count"]
+    if n is not None and n < 1:
+        raise ConfigError(f"jax.host_device_count must be >= 1 or null, got {n}")
+    if d["platform"] not in (None, "cpu", "gpu", "cuda", "rocm", "tpu"):
+        raise ConfigError(f"jax.platform must be one of cpu, gpu, cuda, rocm, tpu or null, got {d['platform']!r}")
+    if d["cache_min_compile_secs"] < 0:
+        raise ConfigError(f"jax.cache_min_compile_secs must be >= 0, got {d['cache_min_compile_secs']}")
+    return d
+
+
+def default_cache_dir() -> str:
+    env = os.environ.get("QUAVJAX_CACHE_DIR")
+    if env:
+        return os.path.expanduser(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "quavjax", "jax")
+
+
+def to_plain(cfg: DictConfig) -> dict:
+    """DictConfig -> plain Python containers (dataclass nodes become dicts)."""
+    obj = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True, structured_config_mode=None)
+    assert isinstance(obj, dict)
+    return obj
+
+
+def validate(cfg) -> dict:
+    """Range-check a composed config and return it as plain Python (dicts, lists, floats).
+
+    Raises ConfigError with one message naming the offending key."""
+    from omegaconf.errors import MissingMandatoryValue, OmegaConfBaseException
+
+    if isinstance(cfg, DictConfig):
+        try:
+            # plain dicts, not dataclass instances: to_object would drop a key added with +key=...
+            d = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+        except MissingMandatoryValue as e:
+            raise ConfigError(f"{e.full_key} is required but has no value") from None
+        except OmegaConfBaseException as e:
+            key = getattr(e, "full_key", "") or "config"
+            raise ConfigError(f"{key}: {e.msg if hasattr(e, 'msg') else e}") from None
+        d.pop("hydra", None)
+    else:
+        d = _asdict(cfg)
+    known = {f.name for f in dataclasses.fields(QuavjaxConfig)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ConfigError(f"{unknown[0]} is not a quavjax config key; keys are: {', '.join(sorted(known))}")
+    if d["precision"] not in PRECISIONS:
+        raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {d['precision']!r}")
+    if not d["analyses"]:
+        raise ConfigError("analyses must name at least one analysis")
+    bad = set(d["report"]["formats"]) - set(FORMATS)
+    if bad:
+        raise ConfigError(f"report.formats: unknown format {sorted(bad)[0]!r}; allowed: {', '.join(FORMATS)}")
+    d["params"] = _check_params(d["params"])
+    d["integrator"] = _check_integrator(d["integrator"])
+    d["basis"] = _check_basis(d["basis"])
+    d["reference"] = _check_reference(d["reference"] or {"kind": "helix"})
+    d["mc"] = _check_mc(d["mc"])
+    d["jax"] = _check_jax(d["jax"])
+    from quavjax import controller, plant
+
+    if d["model"]["name"] not in plant.MODELS:
+        raise ConfigError(f"model.name must be one of {list(plant.MODELS)}, got {d['model']['name']!r}")
+    if d["law"]["name"] not in controller.LAWS:
+        raise ConfigError(f"law.name must be one of {list(controller.LAWS)}, got {d['law']['name']!r}")
+    return d
+
+
+def _asdict(obj) -> dict:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _asdict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {k: _asdict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_asdict(v) for v in obj]
+    return obj

@@ -1,0 +1,407 @@
+"""The report writers: a list of Sections -> report.html, report.md, summary.json.
+
+- ``report.html`` is self-contained: CSS inline, every figure embedded as a base64 PNG
+  data URI, so the single file opens offline in any browser and can be mailed.
+- ``report.md`` holds the same text and tables and links the PNG files beside it.
+- ``summary.json`` is machine-readable: run metadata, every section's ``data`` under
+  ``sections.<key>``, the verdict list, and any extra top-level entries the caller gives
+  (e.g. ``bound_check``). Non-finite floats become ``null`` (NaN) or the strings
+  ``"inf"`` / ``"-inf"``, so the file is strict JSON.
+
+The writers compute nothing; they check that every figure a section names exists.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import datetime as _dt
+import html
+import json
+import math
+import os
+import re
+from typing import Any, Iterable, Sequence
+
+from .section import Figure, Section, Table
+
+__all__ = [
+    "collect_verdicts",
+    "format_value",
+    "jsonable",
+    "markdown_to_html",
+    "summary_dict",
+    "to_html",
+    "to_markdown",
+    "write_report",
+]
+
+
+# ----------------------------------------------------------------------------- values
+
+
+def jsonable(x: Any) -> Any:
+    """A strict-JSON version of x: NumPy/JAX scalars and arrays to Python, NaN to None,
+    +-inf to "inf"/"-inf", tuples to lists, dataclasses and NamedTuples to dicts."""
+    if x is None or isinstance(x, (bool, str)):
+        return x
+    if isinstance(x, int):
+        return x
+    if isinstance(x, float):
+        if math.isnan(x):
+            return None
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return x
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if hasattr(x, "_asdict") and callable(x._asdict):  # NamedTuple
+        return jsonable(x._asdict())
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return jsonable({f.name: getattr(x, f.name) for f in dataclasses.fields(x)})
+    if isinstance(x, (list, tuple, set, frozenset)):
+        return [jsonable(v) for v in x]
+    if hasattr(x, "tolist") and callable(x.tolist):  # numpy / jax arrays and scalars
+        return jsonable(x.tolist())
+    if hasattr(x, "item") and callable(x.item):
+        return jsonable(x.item())
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    if isinstance(x, (_dt.datetime, _dt.date)):
+        return x.isoformat()
+    return str(x)
+
+
+def format_value(v: Any) -> str:
+    """A table cell: floats to 4 significant digits, None as a dash, lists comma-joined."""
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "NaN"
+        if math.isinf(v):
+            return "∞" if v > 0 else "−∞"
+        if v == 0:
+            return "0"
+        a = abs(v)
+        if 1e-3 <= a < 1e5:
+            s = f"{v:.4g}"
+        else:
+            s = f"{v:.3e}"
+        return s
+    if hasattr(v, "tolist") and callable(v.tolist):
+        return format_value(v.tolist())
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(format_value(x) for x in v) + "]"
+    return str(v)
+
+
+# ----------------------------------------------------------------------------- checks
+
+
+def _check(sections: Sequence[Section], outdir: str) -> None:
+    keys = set()
+    for s in sections:
+        if not isinstance(s, Section):
+            raise TypeError(f"the report takes quavjax.report.section.Section objects, got {type(s).__name__}")
+        if s.key in keys:
+            raise ValueError(f"two report sections share the key {s.key!r}")
+        keys.add(s.key)
+        for f in s.figures:
+            p = os.path.join(outdir, f.path)
+            if not os.path.isfile(p):
+                raise FileNotFoundError(f"section {s.key!r} names figure {f.path!r}, which is not in {outdir}")
+        for t in s.tables:
+            for i, row in enumerate(t.rows):
+                if len(row) != len(t.columns):
+                    raise ValueError(
+                        f"section {s.key!r}, table {t.caption!r}: row {i} has {len(row)} cells "
+                        f"for {len(t.columns)} columns"
+                    )
+
+
+def collect_verdicts(sections: Iterable[Section]) -> Section:
+    """One 'Verdicts' section listing every section's verdicts in plain words, in order."""
+    lines, data = [], {}
+    for s in sections:
+        if s.key == "verdicts" or not s.verdicts:
+            continue
+        data[s.key] = list(s.verdicts)
+        for v in s.verdicts:
+            lines.append(f"{s.title}: {v}")
+    text = "" if lines else "No section gave a verdict."
+    return Section(key="verdicts", title="Verdicts", text=text, verdicts=lines, data=data)
+
+
+# ----------------------------------------------------------------------------- markdown
+
+
+def to_markdown(sections: Sequence[Section], title: str, *, subtitle: str = "") -> str:
+    out = [f"# {title}", ""]
+    if subtitle:
+        out += [subtitle, ""]
+    out += ["Contents: " + " · ".join(f"[{s.title}](#{_anchor(s.key)})" for s in sections), ""]
+    for s in sections:
+        out += [f'<a id="{_anchor(s.key)}"></a>', "", f"## {s.title}", ""]
+        if s.text:
+            out += [s.text.strip(), ""]
+        if s.verdicts and s.key != "verdicts":
+            out += ["**Verdicts:**", ""] + [f"- {v}" for v in s.verdicts] + [""]
+        elif s.key == "verdicts":
+            out += [f"{i}. {v}" for i, v in enumerate(s.verdicts, 1)] + [""]
+        for t in s.tables:
+            out += _md_table(t) + [""]
+        for f in s.figures:
+            out += [f"![{_md_escape(f.caption)}]({f.path})", "", f"*{f.caption}*", ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _md_escape(s: str) -> str:
+    return s.replace("[", "(").replace("]", ")").replace("\n", " ")
+
+
+def _md_table(t: Table) -> list[str]:
+    def cell(v):
+        return format_value(v).replace("|", "\\|").replace("\n", " ")
+
+    lines = [f"*{t.caption}*", ""] if t.caption else []
+    lines.append("| " + " | ".join(cell(c) for c in t.columns) + " |")
+    lines.append("|" + "|".join("---" for _ in t.columns) + "|")
+    for row in t.rows:
+        lines.append("| " + " | ".join(cell(v) for v in row) + " |")
+    return lines
+
+
+def _anchor(key: str) -> str:
+    return "sec-" + re.sub(r"[^a-zA-Z0-9_-]+", "-", key)
+
+
+# ----------------------------------------------------------------------------- html
+
+_CSS = """
+body{font-family:-apple-system,"Segoe UI",Roboto,"Helvetica Neue",Arial,sans-serif;
+ color:#1b1b1b;background:#fff;margin:0;line-height:1.5;font-size:15px}
+main{max-width:940px;margin:0 auto;padding:24px 28px 60px}
+h1{font-size:26px;margin:8px 0 4px} h2{font-size:20px;margin:36px 0 8px;
+ border-bottom:2px solid #e3e3e3;padding-bottom:4px} h3{font-size:16px;margin:18px 0 6px}
+.sub{color:#555;margin:0 0 16px} nav{background:#f6f7f9;border:1px solid #e3e3e3;
+ border-radius:6px;padding:8px 14px;margin:14px 0} nav a{margin-right:14px;white-space:nowrap}
+code,pre{font-family:ui-monospace,SFMono-Regular,Menlo,Consolas,monospace;font-size:13px}
+pre{background:#f6f7f9;border:1px solid #e3e3e3;border-radius:4px;padding:8px 10px;overflow-x:auto}
+table{border-collapse:collapse;margin:8px 0 14px;font-size:13.5px;display:block;overflow-x:auto}
+th,td{border:1px solid #d9d9d9;padding:3px 8px;text-align:right;vertical-align:top}
+th{background:#f1f3f5;text-align:center} td:first-child{text-align:left}
+caption{caption-side:top;text-align:left;font-style:italic;color:#444;padding:2px 0 4px}
+figure{margin:14px 0 20px} figure img{max-width:100%;height:auto;border:1px solid #eee}
+figcaption{font-size:13.5px;color:#333;margin-top:4px}
+.verdicts{background:#f3f8f3;border-left:4px solid #2e7d32;padding:6px 14px 6px 30px;margin:10px 0}
+.verdicts.all{background:#fbf8ef;border-left-color:#b58100}
+"""
+
+
+def markdown_to_html(text: str) -> str:
+    """A small Markdown subset to HTML: paragraphs, #-headings, - and 1. lists, ``` code
+    blocks, pipe tables, **bold**, *italic*, `code`, [links](url). Everything is escaped."""
+    lines = text.strip("\n").splitlines()
+    out: list[str] = []
+    i = 0
+    para: list[str] = []
+
+    def flush():
+        if para:
+            out.append("<p>" + _inline(" ".join(para)) + "</p>")
+            para.clear()
+
+    while i < len(lines):
+        line = lines[i]
+        s = line.strip()
+        if s.startswith("```"):
+            flush()
+            i += 1
+            block = []
+            while i < len(lines) and not lines[i].strip().startswith("```"):
+                block.append(lines[i])
+                i += 1
+            pre = "<pre><code>" + html.escape("\n".join(block)) + "</code></pre>"
+            if len(block) > 25:  # long listings (the full config) fold away
+                pre = f"<details><summary>show {len(block)} lines</summary>{pre}</details>"
+            out.append(pre)
+            i += 1
+            continue
+        if not s:
+            flush()
+            i += 1
+            continue
+        m = re.match(r"^(#{1,4})\s+(.*)$", s)
+        if m:
+            flush()
+            level = min(len(m.group(1)) + 2, 6)  # section titles are h2
+            out.append(f"<h{level}>{_inline(m.group(2))}</h{level}>")
+            i += 1
+            continue
+        if s.startswith("|") and i + 1 < len(lines) and re.match(r"^\s*\|?\s*:?-{2,}", lines[i + 1]):
+            flush()
+            rows = []
+            while i < len(lines) and lines[i].strip().startswith("|"):
+                rows.append([c.strip() for c in lines[i].strip().strip("|").split("|")])
+                i += 1
+            head, body = rows[0], rows[2:]
+            h = "<table><thead><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head) + "</tr></thead><tbody>"
+            for r in body:
+                h += "<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>"
+            out.append(h + "</tbody></table>")
+            continue
+        if re.match(r"^([-*])\s+", s) or re.match(r"^\d+[.)]\s+", s):
+            flush()
+            ordered = bool(re.match(r"^\d+[.)]\s+", s))
+            tag = "ol" if ordered else "ul"
+            items = []
+            while i < len(lines):
+                t = lines[i].strip()
+                m2 = re.match(r"^(?:[-*]|\d+[.)])\s+(.*)$", t)
+                if m2:
+                    items.append(m2.group(1))
+                elif t and items and lines[i].startswith((" ", "\t")):
+                    items[-1] += " " + t  # continuation line
+                else:
+                    break
+                i += 1
+            out.append(f"<{tag}>" + "".join(f"<li>{_inline(it)}</li>" for it in items) + f"</{tag}>")
+            continue
+        para.append(s)
+        i += 1
+    flush()
+    return "\n".join(out)
+
+
+def _inline(s: str) -> str:
+    parts = re.split(r"(`[^`]+`)", s)
+    res = []
+    for p in parts:
+        if len(p) >= 2 and p.startswith("`") and p.endswith("`"):
+            res.append("<code>" + html.escape(p[1:-1]) + "</code>")
+            continue
+        e = html.escape(p, quote=False)
+        e = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", e)
+        e = re.sub(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])", r"<em>\1</em>", e)
+        e = re.sub(
+            r"\[([^\]]+)\]\(([^)\s]+)\)",
+            lambda m: f'<a href="{html.escape(m.group(2), quote=True)}">{m.group(1)}</a>',
+            e,
+        )
+        res.append(e)
+    return "".join(res)
+
+
+def _png_data_uri(path: str) -> str:
+    with open(path, "rb") as fh:
+        raw = fh.read()
+    if not raw.startswith(b"\x89PNG\r\n\x1a\n"):
+        raise ValueError(f"figure {path} is not a PNG file")
+    return "data:image/png;base64," + base64.b64encode(raw).decode("ascii")
+
+
+def _html_table(t: Table) -> str:
+    h = "<table>"
+    if t.caption:
+        h += f"<caption>{_inline(t.caption)}</caption>"
+    h += "<thead><tr>" + "".join(f"<th>{html.escape(str(c))}</th>" for c in t.columns) + "</tr></thead><tbody>"
+    for row in t.rows:
+        h += "<tr>" + "".join(f"<td>{html.escape(format_value(v))}</td>" for v in row) + "</tr>"
+    return h + "</tbody></table>"
+
+
+def to_html(sections: Sequence[Section], outdir: str, title: str, *, subtitle: str = "") -> str:
+    """The self-contained page (figures read from outdir and embedded)."""
+    body = [f"<h1>{html.escape(title)}</h1>"]
+    if subtitle:
+        body.append(f'<p class="sub">{_inline(subtitle)}</p>')
+    body.append(
+        "<nav>" + " ".join(f'<a href="#{_anchor(s.key)}">{html.escape(s.title)}</a>' for s in sections) + "</nav>"
+    )
+    for s in sections:
+        body.append(f'<section id="{_anchor(s.key)}"><h2>{html.escape(s.title)}</h2>')
+        if s.text:
+            body.append(markdown_to_html(s.text))
+        if s.verdicts:
+            cls = "verdicts all" if s.key == "verdicts" else "verdicts"
+            tag = "ol" if s.key == "verdicts" else "ul"
+            body.append(
+                f'<div class="{cls}"><{tag}>' + "".join(f"<li>{_inline(v)}</li>" for v in s.verdicts) + f"</{tag}></div>"
+            )
+        for t in s.tables:
+            body.append(_html_table(t))
+        for f in s.figures:
+            uri = _png_data_uri(os.path.join(outdir, f.path))
+            cap = html.escape(f.caption)
+            body.append(f'<figure><img src="{uri}" alt="{cap}"><figcaption>{cap}</figcaption></figure>')
+        body.append("</section>")
+    return (
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>{html.escape(title)}</title><style>{_CSS}</style></head>"
+        "<body><main>\n" + "\n".join(body) + "\n</main></body></html>\n"
+    )
+
+
+# ----------------------------------------------------------------------------- json
+
+
+def summary_dict(sections: Sequence[Section], extra: dict | None = None) -> dict:
+    out: dict[str, Any] = {}
+    for k, v in (extra or {}).items():
+        out[k] = v
+    out["sections"] = {s.key: {"title": s.title, "verdicts": list(s.verdicts), "data": s.data} for s in sections}
+    verdicts = [v for s in sections if s.key == "verdicts" for v in s.verdicts]
+    if not verdicts:
+        verdicts = [f"{s.title}: {v}" for s in sections for v in s.verdicts]
+    out["verdicts"] = verdicts
+    return jsonable(out)
+
+
+# ----------------------------------------------------------------------------- all
+
+
+def _atomic_write(path: str, text: str) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
+
+
+def write_report(
+    sections: Sequence[Section],
+    outdir: str | os.PathLike,
+    *,
+    title: str = "quavjax report",
+    subtitle: str = "",
+    extra: dict | None = None,
+    formats: Sequence[str] = ("html", "md", "json"),
+) -> dict[str, str]:
+    """Write report.html / report.md / summary.json (those in ``formats``) into outdir and
+    return {format: path}. Everything is rendered in memory and checked first, then each
+    file is written atomically, so a failure leaves no half-written report."""
+    outdir = os.fspath(outdir)
+    bad = set(formats) - {"html", "md", "json"}
+    if bad:
+        raise ValueError(f"report.formats: unknown format(s) {sorted(bad)}; allowed: html, md, json")
+    sections = list(sections)
+    _check(sections, outdir)
+    rendered = {}
+    if "html" in formats:
+        rendered["html"] = ("report.html", to_html(sections, outdir, title, subtitle=subtitle))
+    if "md" in formats:
+        rendered["md"] = ("report.md", to_markdown(sections, title, subtitle=subtitle))
+    if "json" in formats:
+        s = summary_dict(sections, extra)
+        rendered["json"] = ("summary.json", json.dumps(s, indent=2, allow_nan=False) + "\n")
+    paths = {}
+    for fmt, (name, text) in rendered.items():
+        p = os.path.join(outdir, name)
+        _atomic_write(p, text)
+        paths[fmt] = p
+    return paths
