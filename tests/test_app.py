@@ -155,7 +155,7 @@ def _cli(args, env, cwd, timeout=180):
         ("params.m=-1", "params.m"),  # negative mass
         ("integrator.dt=-0.01", "integrator.dt"),  # negative dt
         ("params.kappa2=0", "params.kappa2"),  # kappa <= 0
-        ("uncertainty.fields.m.high=0.1", "uncertainty.m"),  # empty range (low 0.4 > high 0.1)
+        ("uncertainty.fields.m.high=0.1", "uncertainty.fields.m"),  # empty range (low 0.4 > high 0.1)
     ],
 )
 def test_cli_bad_input_one_message_no_report(override, key, cache_env, tmp_path):

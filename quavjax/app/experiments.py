@@ -341,7 +341,7 @@ def _robustness(ctx: Context) -> Output:
     if isinstance(succ.get("rate"), (int, float)):
         head["mc.success_rate"] = succ["rate"]
     for k, v in (s.get("counts") or {}).items():
-        if isinstance(v, (int, float)) and not isinstance(v, bool) and k in ("n", "ok", "diverged", "nonfinite"):
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and k in ("n", "ok", "diverged", "non_finite"):
             head[f"mc.{k}"] = v
     for k, v in (sec.data or {}).items():  # the section's own numbers, settings (tol, level...) left out
         if (isinstance(v, (int, float)) and not isinstance(v, bool) and len(head) < 8

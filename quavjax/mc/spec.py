@@ -234,7 +234,7 @@ class UncertaintySpec:
         fields_in = d.pop("fields", None) or {}
         if not isinstance(fields_in, Mapping):
             raise ValueError(f"{where}.fields must be a mapping of parameter name to entry")
-        fields = {name: _field_from(entry, f"{where}.{name}") for name, entry in fields_in.items()}
+        fields = {name: _field_from(entry, f"{where}.fields.{name}") for name, entry in fields_in.items()}
         return UncertaintySpec(fields=fields, **d).validate(where)
 
     def validate(self, where: str = "uncertainty") -> "UncertaintySpec":
@@ -252,9 +252,9 @@ class UncertaintySpec:
             raise ValueError(f"{where}.grid_points must be an int >= 1, got {gp!r}")
         fields = {}
         for name, fs in self.fields.items():
-            w = f"{where}.{name}"
+            w = f"{where}.fields.{name}"
             if name not in allowed:
-                raise ValueError(f"{where}: unknown parameter {name!r}; allowed: {list(allowed)}")
+                raise ValueError(f"{where}.fields: unknown parameter {name!r}; allowed: {list(allowed)}")
             if not isinstance(fs, FieldSpec):
                 fs = _field_from(fs, w)
             vec = name in VECTOR_FIELDS

@@ -63,11 +63,12 @@ def section(result, outdir) -> Section:
     os.makedirs(outdir, exist_ok=True)
     s, mtx, f = result.scalar, result.matrix, result.facts
     figs = []
+    t_in = min(5.0, 0.5 * float(s.t[-1]))  # start of the steady-state insets
     name = _save(_tracking_3d(s, "Fig. 2: position tracking, scalar law (3.14)-(3.15)"), outdir, "fig2_tracking.png")
     figs.append(Figure(name, "Figure 2: 3-D position against the helix reference (scalar law)."))
-    name = _save(_per_axis(s.t, s.e1, "$e_{{1,{}}}$ [m]", "Fig. 3: tracking error $e_1 = p - p_r$", inset_from=5.0), outdir, "fig3_e1.png")
-    figs.append(Figure(name, "Figure 3: e1(t) per axis; the inset shows the steady state (z carries the gravity offset)."))
-    name = _save(_per_axis(s.t, s.e2, "$e_{{2,{}}}$ [m/s]", "Fig. 4: second backstepping error $e_2 = v - \\alpha_e$", inset_from=5.0), outdir, "fig4_e2.png")
+    name = _save(_per_axis(s.t, s.e1, "$e_{{1,{}}}$ [m]", "Fig. 3: tracking error $e_1 = p - p_r$", inset_from=t_in), outdir, "fig3_e1.png")
+    figs.append(Figure(name, f"Figure 3: e1(t) per axis; the insets show t ≥ {t_in:g} s (z carries the gravity offset)."))
+    name = _save(_per_axis(s.t, s.e2, "$e_{{2,{}}}$ [m/s]", "Fig. 4: second backstepping error $e_2 = v - \\alpha_e$", inset_from=t_in), outdir, "fig4_e2.png")
     figs.append(Figure(name, "Figure 4: e2(t) per axis."))
 
     fig, ax = plt.subplots(figsize=(6.4, 3.6))
