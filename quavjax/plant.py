@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-MODELS = ("intermediary", "ideal_attitude")
+MODELS = ("intermediary", "ideal_attitude", "full")  # "full": quavjax/full.py (needs attitude states)
 
 _TINY = 1e-30
 
@@ -75,10 +75,12 @@ def realised_input(model: str, U: jnp.ndarray, params):
         lim = params.tilt_max
         att = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])
         return body_z(att) * up / params.m, up, att
+    if model == "full":
+        raise ValueError("model 'full' has attitude states: its realised input comes from quavjax.full.realise")
     raise ValueError(f"model must be one of {MODELS}, got {model!r}")
 
 
 def accel(v: jnp.ndarray, a_in: jnp.ndarray, params) -> jnp.ndarray:
     """dv/dt = -(1/m) K v - g e3 + a_in + wind   (2.3) with a_in = R(Theta) e3 u_p / m"""
     e3 = jnp.array([0.0, 0.0, 1.0], dtype=v.dtype)
-    return -params.K * v / params.m - params.g * e3 + a_in + params.wind
+    return -(params.K * (1.0 / params.m)) * v - params.g * e3 + a_in + params.wind  # one divide per sample

@@ -74,8 +74,15 @@ def initial_state(params: Params, basis: rbf.Basis, law: str, *, model: str = "i
         if setup is None:
             raise ValueError("initial_state: model 'full' needs setup (U(0) sets its initial attitude)")
         t0 = jnp.zeros((), jnp.result_type(params.m))
-        err = controller.errors(y.p, y.v, setup.reference(t0), params)
-        plant_x = full.init_state(controller.control(law, params, basis, err, y.adapt)[0], params)
+        ideal = setup._replace(disturbance=None)
+        dy = signals_and_rate(t0, y, params, ideal, model="ideal_attitude", law=law)[1]
+
+        def U_of(s):  # U along the ideal_attitude flow from y(0), to first order in s
+            ys = jax.tree.map(lambda a, d: a + s * d, y, dy)
+            err = controller.errors(ys.p, ys.v, setup.reference(t0 + s), params)
+            return controller.control(law, params, basis, err, ys.adapt)[0]
+
+        plant_x = full.init_state(U_of, params)
     return y._replace(inner=Inner(plant_x, dist_mod.init_sensor(params) if delay else ()))
 
 
@@ -87,7 +94,7 @@ def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, l
     plant_x, sensor = (inner.plant, inner.sensor) if isinstance(inner, Inner) else ((), ())
     err_c, att_noise, dsensor = err, None, sensor  # err_c: what the controller reads
     if dist is not None:
-        p_m, v_m, att_noise, dsensor = dist_mod.measure(t, y.p, y.v, sensor, params, dist)
+        p_m, v_m, att_noise, dsensor = dist_mod.measure(t, y.p, y.v, sensor, params, dist, attitude=model in full.MODELS)
         err_c = controller.errors(p_m, v_m, ref_t, params)
     U, dadapt, S, nn = controller.control(law, params, setup.basis, err_c, y.adapt)
     if model in full.MODELS:
@@ -218,6 +225,12 @@ def simulate(
     basis: a quavjax.basis.Basis (default: the paper's 16 diagonal centres, width 1).
     psi_star: the psi* used in L2 (default 0, the Psi = 0 choice of Theorem 1).
     compensated: Kahan-compensated state update (useful in float32 with small dt).
+    disturbance: "auto" (default: gusts / noise / delay compiled in iff a Params field of theirs
+    is nonzero; all zero = the undisturbed loop, bit for bit; under jit / vmap, where params are
+    traced, "auto" means off: pass True or a Spec there), True, False/None (off, their
+    fields ignored), a dict of disturbance.Spec fields, or a Spec. See quavjax.disturbance.
+    model "full": the cascaded quadrotor of quavjax.full (attitude loop, rotors); its trace of
+    extra states is Trajectory.inner (Inner(plant=FullState, sensor=...), else None).
     Float dtype: float32, or float64 when jax_enable_x64 is on.
     """
     check_choice("model", model, plant.MODELS)
@@ -225,8 +238,11 @@ def simulate(
     n_steps = steps_for(t_final, dt)
     if not (isinstance(save_every, int) and save_every >= 1 and n_steps % save_every == 0):
         raise ValueError(f"save_every must be an int >= 1 dividing the step count {n_steps}, got {save_every!r}")
+    spec = dist_mod.make_spec(disturbance, params, float(dt))
+    if model in full.MODELS:
+        full.check(params, float(dt))
     return _simulate(
-        params.as_arrays(), make_setup(reference, basis, psi_star),
+        params.as_arrays(), make_setup(reference, basis, psi_star, spec),
         dt=float(dt), n_save=n_steps // save_every, save_every=save_every,
         model=model, law=law, compensated=bool(compensated),
     )
