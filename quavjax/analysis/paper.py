@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import numpy as np
 
 from .. import basis as rbf
@@ -26,7 +27,7 @@ class PaperResult:
 
 
 def _np(tr: Trajectory) -> Trajectory:
-    return Trajectory(*[None if x is None else np.asarray(x) for x in tr])
+    return jax.tree.map(np.asarray, tr)
 
 
 def _min_centre_distance(chi, basis):

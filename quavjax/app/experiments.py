@@ -275,16 +275,17 @@ def _paper(ctx: Context) -> Output:
     description="one closed loop with the configured model, law, reference and basis",
 )
 def _nominal(ctx: Context) -> Output:
+    import jax
     import numpy as np
 
     from quavjax.analysis.paper import trajectory_facts
     from quavjax.reference import describe
     from quavjax.report import nominal as rn
-    from quavjax.sim import Trajectory, simulate
+    from quavjax.sim import simulate
 
     kw = ctx.sim_kwargs()
     tr = simulate(ctx.params, **kw)
-    tr = Trajectory(*[None if x is None else np.asarray(x) for x in tr])
+    tr = jax.tree.map(np.asarray, tr)
     facts = trajectory_facts(tr, ctx.params, kw["dt"] * kw["save_every"], ctx.basis)
     settings = {"model": ctx.model, "law": ctx.law, "reference": describe(ctx.reference)["kind"],
                 "basis_width": float(np.asarray(ctx.basis.width)), "basis_size": ctx.basis.size,

@@ -37,6 +37,7 @@ from ..params import VECTOR_FIELDS, Params, field_names
 from ..reference import describe
 from . import metrics as metrics_mod
 from . import store
+from .. import disturbance as dist_mod
 from .metrics import Ctx
 from .progress import Progress
 from .results import Results, param_columns
@@ -45,12 +46,7 @@ STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE = 0, 1, 2
 STATUS_NAMES = {0: "ok", 1: "diverged", 2: "non-finite"}
 DEFAULT_CHUNK = 16384
 
-try:  # the `full` model, when present
-    from .. import full as _full
-
-    _MODELS = tuple(plant.MODELS) + tuple(getattr(_full, "MODELS", ()))
-except Exception:  # pragma: no cover
-    _MODELS = tuple(plant.MODELS)
+_MODELS = tuple(plant.MODELS)  # intermediary, ideal_attitude, full
 
 
 # --- the per-sample kernel -------------------------------------------------------------------
@@ -360,7 +356,7 @@ def simulate_batch(
     reference=None,
     basis: Optional[rbf.Basis] = None,
     psi_star=0.0,
-    disturbance=None,
+    disturbance="auto",
     metrics="default",
     chunk_size: Optional[int] = None,
     save_traces=0,
@@ -381,7 +377,8 @@ def simulate_batch(
     """Run every sample of a Params batch (leading axis N) by fixed-step RK4, streaming metrics.
 
     t_final, dt, model, law, reference, basis, psi_star, compensated: as ``quavjax.simulate``.
-    disturbance: None (off) or what ``sim.make_setup`` accepts.
+    disturbance: "auto" (default: gusts / noise / delay compiled in iff some sample sets a field of
+        theirs, decided on the concrete batch), None (off), or what ``sim.make_setup`` accepts.
     metrics: "default" (``metrics.default_metrics()``) or a list of Metric objects / names.
     chunk_size: the most samples per compiled call (default 16384); the run uses
       ceil(N / chunk_size) equal chunks, each rounded up to a multiple of block_size x devices
@@ -440,8 +437,9 @@ def simulate_batch(
     every = _trace_every(n_steps, trace_every) if (len(trace_idx) or worst_traces) else None
 
     dtype = jnp.result_type(float)
-    setup_kw = {} if disturbance is None else {"disturbance": disturbance}
-    setup = sim.make_setup(reference, basis, psi_star, **setup_kw)
+    if isinstance(disturbance, str) and disturbance == "auto":
+        disturbance = dist_mod.spec_for(params_batch, dt)
+    setup = sim.make_setup(reference, basis, psi_star, disturbance)
     mesh = Mesh(np.asarray(devs), ("sample",))
     sharded = NamedSharding(mesh, PartitionSpec("sample"))
     replicated = NamedSharding(mesh, PartitionSpec())
