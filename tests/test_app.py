@@ -123,7 +123,7 @@ def test_bad_values_name_their_key(override, key):
 
 def test_empty_uncertainty_range_names_its_key(tmp_path):
     cfg = compose(["uncertainty.fields.K.low=2"])
-    with pytest.raises(schema.ConfigError, match=r"uncertainty\.K\.low"):
+    with pytest.raises(schema.ConfigError, match=r"uncertainty\.fields\.K\.low"):
         run_experiment(cfg, str(tmp_path))
     assert not os.listdir(tmp_path)
 
