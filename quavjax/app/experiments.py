@@ -257,8 +257,8 @@ def _paper(ctx: Context) -> Output:
     from quavjax.analysis.paper import run_paper
     from quavjax.report import paper as rp
 
-    kw = ctx.sim_kwargs()
-    result = ctx.call(run_paper, ctx.params, _analysis="paper", **kw, **ctx.options("paper"))
+    kw = {**ctx.sim_kwargs(), **ctx.options("paper")}  # analysis.paper.* (dt, save_every, ...) win
+    result = ctx.call(run_paper, ctx.params, _analysis="paper", **kw)
     sec = _section_or_fail(rp, result, ctx.outdir, "paper", **ctx.report_options("paper"))
     facts = getattr(result, "facts", {}) or {}
     head = {}

@@ -96,7 +96,7 @@ class McCfg:
     n_samples: int = 1000
     seed: int = 0
     chunk_size: Optional[int] = None
-    save_traces: int = 8  # decimated traces of this many evenly spaced samples
+    save_traces: int = 256  # decimated traces of this many evenly spaced samples (percentile envelopes)
     worst_traces: int = 4  # and of the k worst samples (re-simulated after the run)
     out_dir: Optional[str] = None  # chunk store: each finished chunk written atomically; a rerun
     #                                with the same inputs resumes from it (nothing recomputed)
