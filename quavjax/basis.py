@@ -3,6 +3,12 @@
 The basis is a small pytree (centres (P, 6), width ()); its size P is static through the
 array shape. S = ||varpi||^2 = sum_i exp(-||chi - iota_i||^2 / w^2) is what the scalar
 law needs, computed as one (P,) exp of an expanded square (no (P, 6) temporary).
+
+Speed (measured, benchmarks/): the sums over the 6 components of chi are written out term by
+term, so that under vmap they stay inside one elementwise XLA fusion instead of becoming
+small dot/reduce ops over a minor axis of length 6. The paper's diagonal centres
+iota_i = c_i * 1 are a `DiagonalBasis` (a `Basis` subclass, same fields, kept through jit as
+the pytree's node type): for it iota_i . chi = c_i * sum(chi), one multiply per centre.
 """
 
 from __future__ import annotations
@@ -22,6 +28,19 @@ class Basis(NamedTuple):
         return int(self.centres.shape[0])
 
 
+class DiagonalBasis(Basis):
+    """A Basis whose every centre is c_i * ones(6) (the paper's [choice]); same fields and values.
+
+    Only a marker for the fast path of `_sq_dist`; `_replace` returns a plain Basis, since new
+    centres need not be diagonal.
+    """
+
+    __slots__ = ()
+
+    def _replace(self, **kw) -> Basis:
+        return Basis(**{**self._asdict(), **kw})
+
+
 def paper_basis(count: int = 16, low: float = -9.0, high: float = 9.0, width: float = 1.0) -> Basis:
     """The paper's centres [choice]: iota_i = c_i * ones(6), c_i evenly spaced in [low, high]."""
     if count < 1:
@@ -30,7 +49,7 @@ def paper_basis(count: int = 16, low: float = -9.0, high: float = 9.0, width: fl
         raise ValueError(f"basis.width must be > 0, got {width}")
     c = np.linspace(low, high, count) if count > 1 else np.array([(low + high) / 2])
     centres = np.repeat(c[:, None], 6, axis=1)
-    return Basis(jnp.asarray(centres, dtype=jnp.result_type(float)), jnp.asarray(width, jnp.result_type(float)))
+    return DiagonalBasis(jnp.asarray(centres, dtype=jnp.result_type(float)), jnp.asarray(width, jnp.result_type(float)))
 
 
 def grid_basis(per_axis: int = 2, low: float = -9.0, high: float = 9.0, width: float = 1.0) -> Basis:
@@ -52,18 +71,31 @@ def make_basis(kind: str = "diagonal", **kw) -> Basis:
     raise ValueError(f"basis.kind must be 'diagonal' or 'grid', got {kind!r}")
 
 
+def _comp_sum(terms):
+    out = terms[0]
+    for x in terms[1:]:
+        out = out + x
+    return out
+
+
 def _sq_dist(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
     """||chi - iota_i||^2 for every centre, (P,), as ||chi||^2 - 2 iota_i.chi + ||iota_i||^2."""
     c = basis.centres
-    d2 = jnp.dot(chi, chi) - 2.0 * (c @ chi) + jnp.sum(c * c, axis=-1)
+    n = chi.shape[0]
+    chi_sq = _comp_sum([chi[j] * chi[j] for j in range(n)])
+    if isinstance(basis, DiagonalBasis):
+        proj = c[:, 0] * _comp_sum([chi[j] for j in range(n)])  # iota_i . chi = c_i sum(chi)
+    else:
+        proj = _comp_sum([c[:, j] * chi[j] for j in range(n)])
+    d2 = chi_sq - 2.0 * proj + jnp.sum(c * c, axis=-1)
     return jnp.maximum(d2, 0.0)
 
 
 def features(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
     """varpi(chi), (P,)   (2.6)"""
-    return jnp.exp(-_sq_dist(basis, chi) / (2.0 * basis.width**2))
+    return jnp.exp(_sq_dist(basis, chi) * (-0.5 / basis.width**2))  # one divide, not P
 
 
 def sq_norm(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
     """S = ||varpi(chi)||^2 = sum_i exp(-||chi - iota_i||^2 / w^2), ()"""
-    return jnp.sum(jnp.exp(-_sq_dist(basis, chi) / basis.width**2))
+    return jnp.sum(jnp.exp(_sq_dist(basis, chi) * (-1.0 / basis.width**2)))  # one divide, not P

@@ -17,6 +17,11 @@ from . import basis as rbf
 LAWS = ("scalar", "matrix")
 
 
+def _dot3(a, b):
+    """a . b over the leading component axis, written out (stays in one fusion under vmap)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 class Errors(NamedTuple):
     e1: jnp.ndarray  # (3,)
     e2: jnp.ndarray  # (3,)
@@ -47,14 +52,14 @@ def control(law: str, params, basis: rbf.Basis, err: Errors, adapt):
         S = rbf.sq_norm(basis, err.chi)
         gain = params.gamma * adapt * S  # gamma psi_hat ||varpi||^2, compared with kappa2
         U = -params.kappa2 * e2 - gain * e2  # (3.14)
-        dpsi = params.gamma * S * jnp.dot(e2, e2) - params.beta * adapt  # (3.15)
+        dpsi = params.gamma * S * _dot3(e2, e2) - params.beta * adapt  # (3.15)
         return U, dpsi, S, gain
     if law == "matrix":
         phi = rbf.features(basis, err.chi)
         nn = adapt.T @ phi
         U = -params.kappa2 * e2 - nn  # U = -kappa2 e2 - W^T varpi
         dW = params.Gamma * (jnp.outer(phi, e2) - params.sigma * adapt)  # Gamma (varpi e2^T - sigma W)
-        return U, dW, jnp.dot(phi, phi), jnp.sqrt(jnp.dot(nn, nn))
+        return U, dW, jnp.dot(phi, phi), jnp.sqrt(_dot3(nn, nn))
     raise ValueError(f"law must be one of {LAWS}, got {law!r}")
 
 

@@ -1,0 +1,348 @@
+"""Choosing the RK4 step from a position tolerance, and checking the achieved error afterwards.
+
+A user asks for an accuracy (max position error along the run, in metres), not a dt.
+
+``choose_dt``: step doubling in float64 on a small subsample of the batch that always contains
+the stiffest samples (largest kappa1 * kappa2: they set the step of a shared fixed step, in the
+first ~0.3 s of transient) and the least damped ones (smallest kappa2: weakly damped errors
+last longest), plus random ones. For a candidate n steps, the run with n steps is compared with
+the run with 2n steps on every coarse step; RK4 is 4th order, so the coarse run's error is
+about 16/15 of that difference. n is then rescaled by (error / target)^(1/4) and the
+estimate redone until it passes, with the largest passing step returned. dt is t_final / n
+(a whole number of steps, as `quavjax.sim.steps_for` requires).
+
+``check_accuracy``: after (or before) a run, the RK4 solution at a given dt, in the dtype the
+batch runs in (float32 roundoff included), against a tight adaptive solve (SciPy DOP853,
+rtol = atol = 1e-12, in float64) on a random subsample plus the stiffest samples, compared on
+every RK4 step (the finest grid there is, so the peak of the error is not missed).
+SciPy is needed only here and only when this function runs; it is imported lazily.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import controller, plant, sim
+from ..integrate import rk4_step
+from ..params import Params, field_names
+
+
+def _models():
+    """The plant models simulate knows (plus the `full` model when that module is present)."""
+    try:
+        from .. import full
+
+        return tuple(plant.MODELS) + tuple(getattr(full, "MODELS", ()))
+    except ImportError:
+        return tuple(plant.MODELS)
+
+
+class DtChoice(NamedTuple):
+    dt: float  # the chosen step, t_final / n_steps
+    n_steps: int
+    est_error: float  # step-doubling estimate of the max position error at dt [m] (float64 truncation)
+    tol: float
+    indices: np.ndarray  # batch indices of the subsample used
+    history: list  # [(n_steps, estimate)] of every candidate tried
+
+
+def _host(params_batch: Params) -> dict:
+    return {f: np.asarray(getattr(params_batch, f)) for f in field_names()}
+
+
+def _n_of(params_batch: Params) -> int:
+    k1 = np.asarray(params_batch.kappa1)
+    if k1.ndim != 1:
+        raise ValueError(f"params_batch must be a batch (leading sample axis); kappa1 has shape {k1.shape}")
+    return int(k1.shape[0])
+
+
+def pick_subsample(params_batch: Params, subsample: int = 16, seed: int = 0) -> np.ndarray:
+    """Batch indices: the subsample//4 stiffest (largest kappa1*kappa2), the subsample//4 least
+    damped (smallest kappa2), the rest drawn at random (seeded) from the others. Sorted, unique."""
+    if not (isinstance(subsample, (int, np.integer)) and subsample >= 1):
+        raise ValueError(f"subsample must be an int >= 1, got {subsample!r}")
+    n = _n_of(params_batch)
+    if n <= subsample:
+        return np.arange(n)
+    k1 = np.asarray(params_batch.kappa1, dtype=np.float64)
+    k2 = np.asarray(params_batch.kappa2, dtype=np.float64)
+    q = max(1, subsample // 4)
+    chosen = list(np.argsort(-(k1 * k2), kind="stable")[:q])
+    for i in np.argsort(k2, kind="stable"):
+        if len(chosen) >= 2 * q:
+            break
+        if i not in chosen:
+            chosen.append(i)
+    rest = np.setdiff1d(np.arange(n), np.asarray(chosen))
+    rng = np.random.default_rng(seed)
+    extra = rng.choice(rest, size=min(subsample - len(chosen), rest.size), replace=False)
+    return np.sort(np.concatenate([np.asarray(chosen, dtype=np.int64), extra.astype(np.int64)]))
+
+
+def _take(host: dict, idx, dtype) -> Params:
+    return Params(**{f: jnp.asarray(v[idx], dtype=dtype) for f, v in host.items()})
+
+
+def _positions(sub: Params, *, t_final, dt, save_every, model, law, reference, basis, compensated):
+    """(k, T, 3) positions of the RK4 runs of the subsample, every `save_every` steps.
+
+    One `sim.simulate` call per sample (its jit cache serves them all): simulate validates its
+    arguments on the host, so it is looped over, not vmapped."""
+    k = int(np.shape(sub.kappa1)[0])
+    out = []
+    for i in range(k):
+        p = jax.tree.map(lambda a: a[i], sub)
+        tr = sim.simulate(
+            p, t_final=t_final, dt=dt, save_every=save_every, model=model, law=law,
+            reference=reference, basis=basis, compensated=compensated,
+        )
+        out.append(np.asarray(tr.p, dtype=np.float64))
+    return np.stack(out)
+
+
+def _check_common(tol, t_final, model, law):
+    if not (isinstance(t_final, (int, float)) and math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"t_final must be a finite number > 0, got {t_final!r}")
+    if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be a finite number > 0 [m], got {tol!r}")
+    sim.check_choice("model", model, _models())
+    sim.check_choice("law", law, controller.LAWS)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "law"))
+def _doubling_kernel(sub: Params, setup, n, t_final, *, model, law):
+    """Per sample: max over the coarse steps of ||p_coarse - p_fine||, coarse = n RK4 steps,
+    fine = 2n, both from t = 0 (n is traced: one compilation serves every candidate)."""
+    dt = t_final / n
+    h = 0.5 * dt
+
+    def one(p):
+        f = sim.vector_field(p, setup, model=model, law=law)
+        y0 = sim.initial_state(p, setup.basis, law, model=model, setup=setup)
+
+        def body(i, c):
+            yc, yf, m = c
+            ti = i.astype(dt.dtype)
+            yc = rk4_step(f, ti * dt, yc, dt)
+            yf = rk4_step(f, (2 * ti) * h, yf, h)
+            yf = rk4_step(f, (2 * ti + 1) * h, yf, h)
+            d = yc.p - yf.p
+            return yc, yf, jnp.maximum(m, jnp.sqrt(jnp.sum(d * d)))  # NaN propagates
+
+        return jax.lax.fori_loop(0, n, body, (y0, y0, jnp.zeros((), dt.dtype)))[2]
+
+    return jax.vmap(one)(sub)
+
+
+def _doubling_error(sub, setup, n, t_final, *, model, law) -> float:
+    """Step-doubling estimate of the max position error of n RK4 steps (float64): RK4 is 4th
+    order, so the coarse error is 16/15 of the coarse-fine difference."""
+    d = np.asarray(_doubling_kernel(sub, setup, jnp.asarray(n, jnp.int32), jnp.float64(t_final), model=model, law=law))
+    if not np.all(np.isfinite(d)):
+        return math.inf
+    return float(np.max(d)) * 16.0 / 15.0
+
+
+def choose_dt(
+    params_batch: Params,
+    tol: float,
+    *,
+    t_final: float = 20.0,
+    model: str = "intermediary",
+    law: str = "scalar",
+    reference=None,
+    basis=None,
+    subsample: int = 16,
+    seed: int = 0,
+    safety: float = 0.5,
+    max_steps: int = 10_000_000,
+    return_info: bool = False,
+):
+    """The largest RK4 step dt = t_final / n whose estimated max position error along the run
+    is <= tol [m], by step doubling on a subsample (see the module docstring).
+
+    The estimate is of the truncation error, computed in float64; in float32 roundoff adds to it
+    (check with `check_accuracy`, or run with compensated=True). Returns dt (float), or a
+    DtChoice with the estimate and history when return_info=True.
+    """
+    _check_common(tol, t_final, model, law)
+    if not (0 < safety <= 1):
+        raise ValueError(f"safety must be in (0, 1], got {safety!r}")
+    idx = pick_subsample(params_batch, subsample, seed)
+    host = _host(params_batch)
+    history = []
+    with jax.enable_x64(True):
+        sub = _take(host, idx, jnp.float64)
+        k1 = np.asarray(host["kappa1"], np.float64)[idx]
+        k2 = np.asarray(host["kappa2"], np.float64)[idx]
+        # first guess from the fastest linear mode (rates kappa1, kappa2): |lambda dt| ~ 0.5
+        lam = float(np.max(np.maximum(k1, k2)))
+        n = max(1, math.ceil(t_final * max(lam, 1.0) / 0.5))
+        best = None  # (n, est) of the passing candidate with fewest steps
+        fail_max = 0  # most steps known to fail
+        setup = sim.make_setup(reference, basis)
+        tried = set()
+        for _ in range(16):
+            est = _doubling_error(sub, setup, n, t_final, model=model, law=law)
+            history.append((n, est))
+            tried.add(n)
+            if est <= tol:
+                best = (n, est) if best is None or n < best[0] else best
+            else:
+                fail_max = max(fail_max, n)
+            if math.isfinite(est) and est > 0:  # RK4: error ~ dt^4; aim at safety * tol
+                prop = max(1, math.ceil(n * (est / (safety * tol)) ** 0.25))
+            elif est == 0:
+                prop = max(1, n // 4)
+            else:  # unstable or non-finite at this step: go much finer
+                prop = 4 * n
+            if best is None:
+                prop = max(prop, fail_max + 1, n + 1)
+                if prop in tried:
+                    prop = 2 * n
+            elif not (fail_max < prop < best[0]) or prop in tried:
+                break  # no untried candidate with fewer steps than the best passing one
+            if prop > max_steps:
+                raise ValueError(
+                    f"tol={tol} m needs more than max_steps={max_steps} RK4 steps over t_final={t_final} s "
+                    f"(last estimate {est:.3g} m at {n} steps)"
+                )
+            n = prop
+        if best is None:
+            raise RuntimeError(f"choose_dt found no step meeting tol={tol} m; tried {history}")
+    n_best, est_best = best
+    dt = t_final / n_best
+    if return_info:
+        return dt, DtChoice(dt, n_best, est_best, float(tol), idx, history)
+    return dt
+
+
+# --- checking against a tight adaptive solve -------------------------------------------------
+
+
+def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol):
+    """(k, T, 3) positions of a DOP853 solve (float64) of the k samples stacked into one system
+    (step control over all of them, so each sample is solved at least as tightly as alone)."""
+    try:
+        from scipy.integrate import solve_ivp
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "check_accuracy needs SciPy for its reference solve (pip install scipy, or "
+            "quavjax[test]); or pass solver='diffrax' with diffrax installed"
+        ) from e
+    from jax.flatten_util import ravel_pytree
+
+    setup = sim.make_setup(reference, basis)
+    k = int(np.shape(sub64.kappa1)[0])
+    p_first = jax.tree.map(lambda a: a[0], sub64)
+    _, unravel = ravel_pytree(sim.initial_state(p_first, setup.basis, law, model=model, setup=setup))
+    y0 = jax.vmap(lambda p: ravel_pytree(sim.initial_state(p, setup.basis, law, model=model, setup=setup))[0])(sub64)
+    dim = int(y0.shape[1])
+
+    def rhs_one(p, t, y):
+        return ravel_pytree(sim.vector_field(p, setup, model=model, law=law)(t, unravel(y)))[0]
+
+    # the k samples as one stacked system: one jitted call per right-hand side for all of them
+    rhs = jax.jit(lambda t, y: jax.vmap(rhs_one, in_axes=(0, None, 0))(sub64, t, y.reshape(k, dim)).reshape(-1))
+
+    def fun(t, y):
+        return np.asarray(rhs(jnp.float64(t), jnp.asarray(y)))
+
+    sol = solve_ivp(fun, (0.0, t_final), np.asarray(y0).reshape(-1), method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
+    if sol.status != 0 or sol.y.shape[1] != len(t_eval):
+        return np.full((k, len(t_eval), 3), np.nan)
+    ys = sol.y.T.reshape(len(t_eval), k, dim)
+    return np.transpose(ys[:, :, :3], (1, 0, 2))  # State leaves flatten p first
+
+
+def _diffrax_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol):
+    try:
+        import diffrax
+    except ImportError as e:  # pragma: no cover
+        raise ImportError("solver='diffrax' needs diffrax (pip install 'quavjax[adaptive]')") from e
+    setup = sim.make_setup(reference, basis)
+
+    from jax.flatten_util import ravel_pytree
+
+    def one(p):
+        f = sim.vector_field(p, setup, model=model, law=law)
+        y0, unravel = ravel_pytree(sim.initial_state(p, setup.basis, law, model=model, setup=setup))  # flat state for diffrax
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(lambda t, y, args: ravel_pytree(f(t, unravel(y)))[0]), diffrax.Dopri8(),
+            0.0, t_final, 1e-4, y0,
+            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+            saveat=diffrax.SaveAt(ts=jnp.asarray(t_eval)), max_steps=1_000_000, throw=False,
+        )
+        return sol.ys[:, :3]
+
+    return np.asarray(jax.jit(jax.vmap(one))(sub64))
+
+
+def check_accuracy(
+    params_batch: Params,
+    dt: float,
+    *,
+    t_final: float = 20.0,
+    model: str = "intermediary",
+    law: str = "scalar",
+    reference=None,
+    basis=None,
+    subsample: int = 16,
+    seed: int = 0,
+    compensated: bool = False,
+    dtype=None,
+    solver: str = "scipy",
+    rtol: float = 1e-12,
+    atol: float = 1e-12,
+) -> dict:
+    """Max position error [m] of RK4 at dt along the run, on a subsample, against a tight solve.
+
+    RK4 runs in `dtype` (default: JAX's default float, i.e. the dtype a batch would run in) with
+    `compensated` as given; the reference (solver 'scipy': DOP853, or 'diffrax': Dopri8) in
+    float64 at rtol/atol. Errors are measured at every RK4 step. Returns a JSON-able dict:
+    max_pos_error, worst_index (batch index), t_at_max, per-sample maxima, indices, settings.
+    """
+    _check_common(None, t_final, model, law)
+    n_steps = sim.steps_for(t_final, dt)
+    sim.check_choice("solver", solver, ("scipy", "diffrax"))
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    idx = pick_subsample(params_batch, subsample, seed)
+    host = _host(params_batch)
+    t0 = time.perf_counter()
+    kw = dict(t_final=t_final, model=model, law=law, reference=reference, basis=basis)
+    with jax.enable_x64(dtype == jnp.float64):
+        rk4 = _positions(_take(host, idx, dtype), dt=dt, save_every=1, compensated=compensated, **kw)
+    t_eval = np.arange(n_steps + 1) * dt
+    t_eval[-1] = min(t_eval[-1], t_final)
+    with jax.enable_x64(True):
+        sub64 = _take(host, idx, jnp.float64)
+        ref_fn = _scipy_reference if solver == "scipy" else _diffrax_reference
+        ref = ref_fn(sub64, t_eval, rtol=rtol, atol=atol, **kw)
+    err = np.linalg.norm(rk4 - ref, axis=-1)  # (k, T) Euclidean position error
+    per = np.nanmax(np.where(np.isfinite(err), err, np.inf), axis=1)
+    w = int(np.argmax(per))
+    kmax = int(np.argmax(np.where(np.isfinite(err[w]), err[w], np.inf)))
+    return {
+        "max_pos_error": float(per[w]),
+        "worst_index": int(idx[w]),
+        "t_at_max": float(t_eval[kmax]),
+        "per_sample_max": [float(x) for x in per],
+        "indices": [int(i) for i in idx],
+        "dt": float(dt),
+        "n_steps": int(n_steps),
+        "t_final": float(t_final),
+        "dtype": str(dtype),
+        "compensated": bool(compensated),
+        "reference_solver": ("scipy DOP853" if solver == "scipy" else "diffrax Dopri8") + f" rtol={rtol:g} atol={atol:g} (float64)",
+        "grid": "every RK4 step",
+        "subsample": "stiffest (max kappa1*kappa2), least damped (min kappa2), random (seed %d)" % seed,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }

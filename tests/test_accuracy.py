@@ -1,0 +1,165 @@
+"""Step choice from a tolerance (quavjax.mc.accuracy) and the fast kernel's formulation."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quavjax import basis as rbf
+from quavjax import controller, plant, sim
+from quavjax.mc import accuracy
+from quavjax.params import broadcast_batch, paper_params
+
+
+def _batch(n, seed=0):
+    rng = np.random.default_rng(seed)
+    base = broadcast_batch(paper_params(), n)
+    return base.replace(
+        kappa1=jnp.asarray(rng.uniform(1, 30, n)), kappa2=jnp.asarray(rng.uniform(2, 20, n)),
+        K=jnp.asarray(rng.uniform(0, 1, (n, 3))), p0=jnp.asarray(rng.uniform(-1, 1, (n, 3))),
+        v0=jnp.asarray(rng.uniform(-1, 1, (n, 3))), psi0=jnp.asarray(rng.uniform(0, 1, n)),
+    ).as_arrays()
+
+
+def test_choose_dt_meets_tolerance_checked_against_scipy():
+    pytest.importorskip("scipy")
+    pb = _batch(40, seed=1)
+    tol, tf = 1e-5, 0.5
+    dt, info = accuracy.choose_dt(pb, tol, t_final=tf, subsample=4, seed=0, return_info=True)
+    assert abs(dt * info.n_steps - tf) < 1e-12
+    assert info.est_error <= tol
+    # the stiffest sample of the batch is always in the subsample
+    k1k2 = np.asarray(pb.kappa1) * np.asarray(pb.kappa2)
+    assert int(np.argmax(k1k2)) in set(info.indices.tolist())
+    chk = accuracy.check_accuracy(pb, dt, t_final=tf, subsample=4, seed=0, dtype="float64")
+    assert chk["max_pos_error"] <= tol
+    # not needlessly small: RK4 at the chosen step is within a factor 20 of the tolerance
+    assert chk["max_pos_error"] >= tol / 20
+    # and the step-doubling estimate predicts the measured error
+    assert 0.5 < info.est_error / chk["max_pos_error"] < 2.0
+    # twice the step misses the tolerance (error ~ dt^4), so the answer is near the largest
+    n_coarse = info.n_steps // 2
+    chk2 = accuracy.check_accuracy(pb, tf / n_coarse, t_final=tf, subsample=4, seed=0, dtype="float64")
+    assert chk2["max_pos_error"] > tol
+
+
+def test_pick_subsample_and_validation():
+    pb = _batch(50, seed=2)
+    idx = accuracy.pick_subsample(pb, 8, seed=3)
+    assert len(idx) == 8 and len(set(idx.tolist())) == 8
+    k1, k2 = np.asarray(pb.kappa1), np.asarray(pb.kappa2)
+    assert set(np.argsort(-k1 * k2)[:2]) <= set(idx.tolist())
+    assert set(np.argsort(k2)[:2]) <= set(idx.tolist())
+    assert np.array_equal(idx, accuracy.pick_subsample(pb, 8, seed=3))  # reproducible from the seed
+    assert len(accuracy.pick_subsample(_batch(3), 16)) == 3
+    with pytest.raises(ValueError, match="tol"):
+        accuracy.choose_dt(pb, -1.0, t_final=1.0)
+    with pytest.raises(ValueError, match="t_final"):
+        accuracy.choose_dt(pb, 1e-4, t_final=0.0)
+    with pytest.raises(ValueError, match="law"):
+        accuracy.choose_dt(pb, 1e-4, t_final=1.0, law="nope")
+    with pytest.raises(ValueError, match="subsample"):
+        accuracy.pick_subsample(pb, 0)
+    with pytest.raises(ValueError, match="not a whole number"):
+        accuracy.check_accuracy(pb, 0.3, t_final=1.0)
+
+
+# --- the kernel's formulation against straightforward implementations -------------------------
+
+
+def _direct_sq_norm(centres, width, chi):
+    d = np.asarray(chi, np.float64)[None, :] - np.asarray(centres, np.float64)
+    return float(np.sum(np.exp(-np.sum(d * d, axis=1) / float(width) ** 2)))
+
+
+def test_basis_fast_paths_match_direct_formula():
+    rng = np.random.default_rng(0)
+    diag = rbf.paper_basis()
+    assert isinstance(diag, rbf.DiagonalBasis) and isinstance(diag, rbf.Basis)
+    plain = rbf.Basis(diag.centres, diag.width)  # same centres, generic path
+    grid = rbf.grid_basis(2, width=1.5)
+    for _ in range(5):
+        chi = jnp.asarray(rng.uniform(-8, 8, 6))
+        for b in (diag, plain, grid):
+            assert float(rbf.sq_norm(b, chi)) == pytest.approx(_direct_sq_norm(b.centres, b.width, chi), rel=1e-5, abs=1e-12)
+        np.testing.assert_allclose(rbf.features(diag, chi), rbf.features(plain, chi), rtol=1e-5, atol=1e-30)
+    # the marker survives jit (pytree node type) and a _replace drops it (new centres may not be diagonal)
+    out = jax.jit(lambda b: b)(diag)
+    assert type(out) is rbf.DiagonalBasis
+    assert type(diag._replace(width=jnp.asarray(2.0))) is rbf.Basis
+    # a non-diagonal centre set given as DiagonalBasis would be wrong: the generic Basis stays right
+    c = jnp.asarray(rng.uniform(-3, 3, (4, 6)))
+    chi = jnp.asarray(rng.uniform(-3, 3, 6))
+    assert float(rbf.sq_norm(rbf.Basis(c, jnp.asarray(1.0)), chi)) == pytest.approx(_direct_sq_norm(c, 1.0, chi), rel=1e-5)
+
+
+def test_written_out_sums_match_numpy():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=3), rng.normal(size=3)
+    assert float(controller._dot3(jnp.asarray(a), jnp.asarray(b))) == pytest.approx(float(a @ b), rel=1e-6)
+    assert float(plant.thrust(jnp.asarray(a), 0.5)) == pytest.approx(0.5 * float(np.linalg.norm(a)), rel=1e-6)
+
+
+def test_diagonal_fast_path_does_not_change_the_closed_loop():
+    """The closed-loop rate with the DiagonalBasis (fast path) == with the same centres as a
+    plain Basis (generic path), at random states and times, for both laws."""
+    rng = np.random.default_rng(4)
+    d = rbf.paper_basis()
+    plain = rbf.Basis(d.centres, d.width)
+    p = paper_params()
+    for law in ("scalar", "matrix"):
+        s_fast, s_plain = sim.make_setup(None, d), sim.make_setup(None, plain)
+        for _ in range(3):
+            y = sim.initial_state(p, d, law)
+            y = y._replace(p=jnp.asarray(rng.uniform(-3, 3, 3)), v=jnp.asarray(rng.uniform(-3, 3, 3)))
+            if law == "matrix":
+                y = y._replace(adapt=jnp.asarray(rng.normal(size=(16, 3))))
+            t = float(rng.uniform(0, 5))
+            fa = sim.signals_and_rate(t, y, p, s_fast, model="intermediary", law=law)
+            fb = sim.signals_and_rate(t, y, p, s_plain, model="intermediary", law=law)
+            for a, b in zip(jax.tree.leaves(fa), jax.tree.leaves(fb)):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-5)
+
+
+def test_xla_configure_in_fresh_process():
+    from quavjax import _xla
+
+    assert _xla.flags(2) == "--xla_cpu_experimental_ynn_fusion_type= --xla_force_host_platform_device_count=2"
+    assert _xla.flags(1, ynn_off=False) == ""
+    with pytest.raises(ValueError, match="host_devices"):
+        _xla.flags(0)
+    # here JAX has started (or XLA_FLAGS is set): configure must not touch anything
+    before = os.environ.get("XLA_FLAGS")
+    jnp.zeros(1).block_until_ready()
+    assert _xla.configure(host_devices=2) is False
+    assert os.environ.get("XLA_FLAGS") == before
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    # one fresh process: configure() sets the flags before JAX starts, then refuses once it has
+    code = ("import runpy; x = runpy.run_path(%r); ok = x['configure'](host_devices=2); "
+            "import jax, os; n = jax.device_count(); again = x['configure'](host_devices=3); "
+            "print(ok, n, again, os.environ['XLA_FLAGS'])" % _xla.__file__)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[:3] == ["True", "2", "False"]
+    assert "--xla_cpu_experimental_ynn_fusion_type=" in out.stdout
+
+
+def test_solve_adaptive_matches_fine_rk4():
+    pytest.importorskip("diffrax")
+    from quavjax.mc import adaptive
+
+    pb = _batch(3, seed=5)
+    sol = adaptive.solve_adaptive(pb, t_final=0.5, rtol=1e-9, n_save=6)
+    assert sol.p.shape == (3, 6, 3) and sol.ok.all() and (sol.n_steps > 10).all()
+    for i in range(3):
+        tr = sim.simulate(jax.tree.map(lambda a: a[i], pb), t_final=0.5, dt=1e-3, save_every=100)
+        np.testing.assert_allclose(sol.p[i], np.asarray(tr.p), rtol=0, atol=2e-5)  # float32 run
+    with pytest.raises(ValueError, match="solver"):
+        adaptive.solve_adaptive(pb, t_final=0.5, solver="euler")
+    with pytest.raises(ValueError, match="rtol"):
+        adaptive.solve_adaptive(pb, t_final=0.5, rtol=0.0)
