@@ -15,9 +15,10 @@ def _axpy(a, x, y):
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
-def rk4_increment(f, t, y, dt):
-    """dt * (k1 + 2 k2 + 2 k3 + k4) / 6 for dy/dt = f(t, y)."""
-    k1 = f(t, y)
+def rk4_increment(f, t, y, dt, k1=None):
+    """dt * (k1 + 2 k2 + 2 k3 + k4) / 6 for dy/dt = f(t, y); pass k1 = f(t, y) when the caller
+    has already evaluated it (the Monte Carlo engine reads its signals for the metrics)."""
+    k1 = f(t, y) if k1 is None else k1
     k2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
     k3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
     k4 = f(t + dt, _axpy(dt, k3, y))

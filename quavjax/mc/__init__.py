@@ -1,6 +1,7 @@
 """Monte Carlo engine: uncertainty specs, sampling designs, ``simulate_batch`` with streaming
 metrics (chunked, sharded over local devices, resumable), result tables and summaries."""
 
+from .accuracy import check_accuracy, choose_dt
 from .engine import STATUS_NAMES, run, simulate_batch
 from .metrics import Ctx, Metric, default_metrics
 from .results import Results, column_stats, format_summary, load_results, summary
@@ -15,6 +16,8 @@ __all__ = [
     "Results",
     "STATUS_NAMES",
     "UncertaintySpec",
+    "check_accuracy",
+    "choose_dt",
     "column_stats",
     "default_metrics",
     "format_summary",

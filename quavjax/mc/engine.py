@@ -32,7 +32,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .. import basis as rbf
 from .. import controller, plant, sim
-from ..integrate import kahan_add
+from ..integrate import kahan_add, rk4_increment
 from ..params import VECTOR_FIELDS, Params, field_names
 from ..reference import describe
 from . import metrics as metrics_mod
@@ -67,10 +67,6 @@ def _max_abs(tree) -> jnp.ndarray:
     return functools.reduce(jnp.maximum, leaves)
 
 
-def _axpy(a, x, y):
-    return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
-
-
 def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compensated):
     """The scan body of one sample: (carry) -> (carry, (sig_k, k)) and the final-state update."""
     ctx = Ctx(p, ex, dt, n_steps)
@@ -95,11 +91,7 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
         # signal would keep signals no metric uses (arcsin, arctan of the attitude) alive
         sig_ok = _all_finite(k1)
         mc = update_metrics(mc, k, t, sig, y, active & sig_ok)
-        # RK4 from the k1 already evaluated (same arithmetic as integrate.rk4_increment)
-        k2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
-        k3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
-        k4 = f(t + dt, _axpy(dt, k3, y))
-        dy = jax.tree.map(lambda a, b, c, d: (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), k1, k2, k3, k4)
+        dy = rk4_increment(f, t, y, dt, k1=k1)  # RK4 from the k1 already evaluated
         if compensated:
             y_new, comp_new = kahan_add(y, comp, dy)
         else:
