@@ -305,16 +305,26 @@ def _run_mc(ctx: Context):
         spec = UncertaintySpec.from_dict(ctx.cfg["uncertainty"], where="uncertainty")
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    m = ctx.cfg["mc"]
+    m, tol = ctx.cfg["mc"], ctx.cfg["integrator"].get("tol")
     batch = mc.sample(spec, m["n_samples"], m["seed"], ctx.params, reference=ctx.reference)
     kw = ctx.sim_kwargs()
     kw.pop("save_every", None)
-    kw.update(
-        chunk_size=m["chunk_size"], save_traces=m["save_traces"], worst_traces=m["worst_traces"],
-        out_dir=m["out_dir"], progress=ctx.cfg["progress"],
-        meta={"seed": int(m["seed"]), "spec": spec.to_dict(), "design": spec.design},
-    )
-    return ctx.call(mc.simulate_batch, batch, _analysis="robustness", **kw, **ctx.options("robustness"))
+    structural = {k: kw[k] for k in ("t_final", "model", "law", "reference", "basis")}
+    meta = {"seed": int(m["seed"]), "spec": spec.to_dict(), "design": spec.design}
+    if tol is not None:  # the user asked for an accuracy, not a dt
+        kw["dt"], info = mc.choose_dt(batch, tol, seed=m["seed"], return_info=True, **structural)
+        meta["dt_choice"] = {"tol": tol, "dt": info.dt, "n_steps": info.n_steps, "est_error": info.est_error}
+    kw.update(chunk_size=m["chunk_size"], save_traces=m["save_traces"], worst_traces=m["worst_traces"],
+              out_dir=m["out_dir"], progress=ctx.cfg["progress"], meta=meta)
+    results = ctx.call(mc.simulate_batch, batch, _analysis="robustness", **kw, **ctx.options("robustness"))
+    if m["check_accuracy"]:  # the achieved error, measured after the run against a tight solve
+        acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"],
+                                compensated=kw["compensated"], **structural)
+        results.metadata["accuracy"] = {k: acc[k] for k in ("max_pos_error", "worst_index", "t_at_max", "indices")
+                                        if k in acc}
+        log.info("accuracy: max position error %.3g m against DOP853 on %d samples",
+                 acc["max_pos_error"], len(acc.get("indices", ())))
+    return results
 
 
 @analysis(

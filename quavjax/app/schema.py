@@ -69,6 +69,8 @@ class IntegratorCfg:
     t_final: float = 20.0  # [s]
     save_dt: float = 0.02  # [s] spacing of saved trace points (the same times whatever dt)
     compensated: bool = False  # Kahan-compensated state update
+    tol: Optional[float] = None  # [m] Monte Carlo: ask for a position accuracy instead of a dt
+    #                              (quavjax.mc.choose_dt picks the step; integrator.dt is then ignored)
 
 
 @dataclasses.dataclass
@@ -100,6 +102,8 @@ class McCfg:
     worst_traces: int = 4  # and of the k worst samples (re-simulated after the run)
     out_dir: Optional[str] = None  # chunk store: each finished chunk written atomically; a rerun
     #                                with the same inputs resumes from it (nothing recomputed)
+    check_accuracy: int = 8  # after the run, this many samples (stiffest, least damped, random)
+    #                          against SciPy DOP853 at 1e-12: the achieved error is reported (0: off)
 
 
 @dataclasses.dataclass
@@ -239,6 +243,10 @@ def _check_integrator(d: dict) -> dict:
     n = round(tf / dt)
     if abs(n * dt - tf) > 1e-9 * max(1.0, tf):
         raise ConfigError(f"integrator.t_final ({tf}) must be a whole number of steps of integrator.dt ({dt})")
+    if d.get("tol") is not None:
+        tol = _num("integrator.tol", d["tol"])
+        if not (tol > 0 and math.isfinite(tol)):
+            raise ConfigError(f"integrator.tol must be a finite number > 0 [m] or null, got {tol}")
     sdt = _num("integrator.save_dt", d["save_dt"])
     if not (sdt > 0 and math.isfinite(sdt)):
         raise ConfigError(f"integrator.save_dt must be a finite number > 0 [s], got {sdt}")
@@ -301,6 +309,8 @@ def _check_mc(d: dict) -> dict:
         raise ConfigError(f"mc.save_traces must be >= 0, got {d['save_traces']}")
     if d["worst_traces"] < 0:
         raise ConfigError(f"mc.worst_traces must be >= 0, got {d['worst_traces']}")
+    if d["check_accuracy"] < 0:
+        raise ConfigError(f"mc.check_accuracy must be >= 0 (samples checked), got {d['check_accuracy']}")
     return d
 
 

@@ -258,7 +258,18 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
         + f"): {counts['ok']} ok, {counts['diverged']} diverged, {counts['non_finite']} non-finite. "
         "Statistics are over ok samples with finite values; rates are over all samples."
     )
-    data = {"counts": counts, "success": s.get("success"), "rates": {"success": r_succ, "diverged": r_div,
+    meta = md.get("meta", {})
+    if "dt_choice" in meta:
+        c = meta["dt_choice"]
+        text += (f" The step was chosen for a position tolerance of {_fmt(c['tol'])} m: dt = {_fmt(c['dt'])} s "
+                 f"({c['n_steps']} steps), step-doubling estimate {_fmt(c['est_error'])} m.")
+    acc = md.get("accuracy")
+    if acc:
+        text += (f" Accuracy measured after the run: the largest position error of RK4 against SciPy DOP853 "
+                 f"(rtol = atol = 1e-12) over {len(acc['indices'])} samples (the stiffest, the least damped and "
+                 f"random ones), at every step, is {_fmt(acc['max_pos_error'])} m (sample {acc['worst_index']}, "
+                 f"t = {_fmt(acc['t_at_max'])} s).")
+    data = {"accuracy": acc, "counts": counts, "success": s.get("success"), "rates": {"success": r_succ, "diverged": r_div,
                                                                       "non_finite": r_nf},
             "tol": tol, "settle_time": settle, "drawn": drawn,
             "metrics": {k: {"count": v["count"], "mean": v["mean"], "p50": v["percentiles"].get("p50"),
