@@ -162,7 +162,6 @@ def w_numpy(a):
 
 def w_scipy(a):
     sys.path.insert(0, HERE)
-    import numpy as np
     import numpy_rk4
     import workload
     from scipy.integrate import solve_ivp
@@ -205,7 +204,6 @@ def _diffrax_rk4_solver():
 def w_diffrax_rk4(a):
     jax = _setup_worker(a["dtype"], a["devices"])
     import diffrax
-    import jax.numpy as jnp
     import workload
     from jax.flatten_util import ravel_pytree
 

@@ -16,3 +16,15 @@ def golden():
     import json
 
     return json.loads((SHARED / "paper" / "golden.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def cache_env(tmp_path_factory):
+    """Environment of the app's subprocess runs: CPU, one persistent compilation cache for the session."""
+    env = dict(os.environ)
+    cache = tmp_path_factory.getbasetemp() / "quavjax-jaxcache"
+    cache.mkdir(exist_ok=True)
+    env["QUAVJAX_CACHE_DIR"] = str(cache)
+    env["JAX_PLATFORMS"] = "cpu"
+    env.pop("HYDRA_FULL_ERROR", None)
+    return env

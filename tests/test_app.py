@@ -24,18 +24,6 @@ TINY = ["integrator.t_final=4.0", "integrator.dt=0.02", "integrator.save_dt=0.04
 PAPER_TINY = ["integrator.t_final=6.0", "integrator.dt=0.02", "integrator.save_dt=0.04"]
 
 
-@pytest.fixture(scope="session")
-def cache_env(tmp_path_factory):
-    """Environment of the subprocess runs: CPU, one persistent compilation cache for the session."""
-    env = dict(os.environ)
-    cache = tmp_path_factory.getbasetemp() / "quavjax-jaxcache"
-    cache.mkdir(exist_ok=True)
-    env["QUAVJAX_CACHE_DIR"] = str(cache)
-    env["JAX_PLATFORMS"] = "cpu"
-    env.pop("HYDRA_FULL_ERROR", None)
-    return env
-
-
 @pytest.fixture(autouse=True)
 def _restore_jax_flags():
     """In-process runs set process-level JAX flags; give the other tests theirs back."""

@@ -88,7 +88,6 @@ def test_planted_violation_is_caught(runs):
 
 def test_dL2dt_matches_the_closed_form():
     # the jvp rate inside the metric equals e1.(e2 - k1 e1) + e2.(f + U) + (psi - psi*) dpsi/dt
-    from quavjax import controller
     from quavjax.sim import initial_state, make_setup, signals_and_rate
 
     p = paper_params()

@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import itertools
 import json
-import os
 import re
 import subprocess
 import sys
@@ -19,17 +18,6 @@ from quavjax.app.gather import comparison, gather
 # the same program as test_app.py's CLI run: the session's compilation cache serves every job
 TINY = ["analyses=[nominal]", "integrator.t_final=4.0", "integrator.dt=0.02", "integrator.save_dt=0.04"]
 NAMES = sorted(sweeps.files())
-
-
-@pytest.fixture(scope="session")
-def cache_env(tmp_path_factory):
-    env = dict(os.environ)
-    cache = tmp_path_factory.getbasetemp() / "quavjax-jaxcache"
-    cache.mkdir(exist_ok=True)
-    env["QUAVJAX_CACHE_DIR"] = str(cache)
-    env["JAX_PLATFORMS"] = "cpu"
-    env.pop("HYDRA_FULL_ERROR", None)
-    return env
 
 
 def test_the_structural_sweeps_exist():

@@ -45,9 +45,7 @@ def run_experiment(cfg, outdir: str, *, meta: Optional[dict] = None) -> dict:
     """Validate ``cfg`` (DictConfig or plain dict), run its analyses, write the report into
     outdir; return the summary dict. Raises ConfigError / AnalysisUnavailable before
     anything is computed; on a failure later, removes the files it wrote (no half report)."""
-    from omegaconf import DictConfig, OmegaConf
-
-    from . import env, experiments, runinfo, schema
+    from . import env, experiments, schema
 
     meta = dict(meta or {})
     c = schema.validate(cfg)

@@ -23,7 +23,7 @@ import os
 import re
 from typing import Any, Iterable, Sequence
 
-from .section import Figure, Section, Table
+from .section import Section, Table
 
 __all__ = [
     "collect_verdicts",
