@@ -42,4 +42,12 @@ def choices_in_force(params, *, model, law, reference, basis, dt, t_final) -> li
            "the paper gives no values)."),
         f"Reference: {describe(reference)}.",
     ]
+    if model == "full":
+        lines.append(
+            f"Full model [choices, the paper gives none]: attitude gains κ3 = {_fmt(params.kappa3)}, "
+            f"κ4 = {_fmt(params.kappa4)}, γa = {_fmt(params.gamma_a)}, βa = {_fmt(params.beta_a)}, "
+            f"ψ̂a(0) = {_fmt(params.psi_a0)}; η_re's derivatives from a second-order command filter "
+            f"(ωn = {_fmt(params.cmd_omega)} rad/s, ζ = {_fmt(params.cmd_zeta)}); attitude RBF centres c_i·1 in R⁹ on "
+            f"[−9, 9], width 1; rotors b = {_fmt(params.rotor_b)}, d = {_fmt(params.rotor_d)}, l = {_fmt(params.arm)} m, "
+            f"ω_max = {_fmt(params.omega_max)}, motor lag τ = {_fmt(params.motor_tau)} s.")
     return lines
