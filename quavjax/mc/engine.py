@@ -82,15 +82,19 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
         new = tuple(m.update(c, k, t, sig, y, ctx) for m, c in zip(metrics, mc))
         return _tree_where(ok, new, mc)
 
-    def body(carry, _):
-        k, y, comp, mc, status, fstep = carry
+    def observe(k, y, mc, status):
+        """Signals of state k fed to the metrics (while the sample is ok), and its rate k1."""
         t = k.astype(dtype) * dt
         sig, k1 = rate(t, y)
         active = status == STATUS_OK
         # finiteness of the rate (computed anyway) stands for the signals: checking every
         # signal would keep signals no metric uses (arcsin, arctan of the attitude) alive
         sig_ok = _all_finite(k1)
-        mc = update_metrics(mc, k, t, sig, y, active & sig_ok)
+        return t, sig, k1, active, sig_ok, update_metrics(mc, k, t, sig, y, active & sig_ok)
+
+    def body(carry, _):
+        k, y, comp, mc, status, fstep = carry
+        t, sig, k1, active, sig_ok, mc = observe(k, y, mc, status)
         dy = rk4_increment(f, t, y, dt, k1=k1)  # RK4 from the k1 already evaluated
         if compensated:
             y_new, comp_new = kahan_add(y, comp, dy)
@@ -109,11 +113,7 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
 
     def final(carry):
         k, y, comp, mc, status, fstep = carry
-        t = k.astype(dtype) * dt
-        sig, k1 = rate(t, y)
-        active = status == STATUS_OK
-        sig_ok = _all_finite(k1)
-        mc = update_metrics(mc, k, t, sig, y, active & sig_ok)
+        _, sig, _, active, sig_ok, mc = observe(k, y, mc, status)
         fail_now = active & ~sig_ok
         status = jnp.where(fail_now, STATUS_NONFINITE, status).astype(jnp.int32)
         fstep = jnp.where(fail_now, k, fstep).astype(jnp.int32)
