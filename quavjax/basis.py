@@ -31,7 +31,7 @@ class Basis(NamedTuple):
 class DiagonalBasis(Basis):
     """A Basis whose every centre is c_i * ones(6) (the paper's [choice]); same fields and values.
 
-    Only a marker for the fast path of `_sq_dist`; `_replace` returns a plain Basis, since new
+    Only a marker for the fast path of `_log_features`; `_replace` returns a plain Basis, since new
     centres need not be diagonal.
     """
 
@@ -78,24 +78,27 @@ def _comp_sum(terms):
     return out
 
 
-def _sq_dist(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
-    """||chi - iota_i||^2 for every centre, (P,), as ||chi||^2 - 2 iota_i.chi + ||iota_i||^2."""
+def _log_features(basis: Basis, chi: jnp.ndarray, scale) -> jnp.ndarray:
+    """-scale ||chi - iota_i||^2 for every centre, (P,), clamped <= 0 (roundoff), from the
+    expansion ||chi||^2 - 2 iota_i.chi + ||iota_i||^2. The per-centre constants 2 scale iota_i
+    and scale ||iota_i||^2 do not depend on the sample (computed once per batch under vmap),
+    leaving 4 flops per centre and sample: one multiply-add, a min and a subtract."""
     c = basis.centres
     n = chi.shape[0]
-    chi_sq = _comp_sum([chi[j] * chi[j] for j in range(n)])
+    q = scale * _comp_sum([chi[j] * chi[j] for j in range(n)])
+    a = (2.0 * scale) * c
     if isinstance(basis, DiagonalBasis):
-        proj = c[:, 0] * _comp_sum([chi[j] for j in range(n)])  # iota_i . chi = c_i sum(chi)
+        lin = a[:, 0] * _comp_sum([chi[j] for j in range(n)])  # iota_i . chi = c_i sum(chi)
     else:
-        proj = _comp_sum([c[:, j] * chi[j] for j in range(n)])
-    d2 = chi_sq - 2.0 * proj + jnp.sum(c * c, axis=-1)
-    return jnp.maximum(d2, 0.0)
+        lin = _comp_sum([a[:, j] * chi[j] for j in range(n)])
+    return jnp.minimum(lin - scale * jnp.sum(c * c, axis=-1), q) - q
 
 
 def features(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
     """varpi(chi), (P,)   (2.6)"""
-    return jnp.exp(_sq_dist(basis, chi) * (-0.5 / basis.width**2))  # one divide, not P
+    return jnp.exp(_log_features(basis, chi, 0.5 / basis.width**2))
 
 
 def sq_norm(basis: Basis, chi: jnp.ndarray) -> jnp.ndarray:
     """S = ||varpi(chi)||^2 = sum_i exp(-||chi - iota_i||^2 / w^2), ()"""
-    return jnp.sum(jnp.exp(_sq_dist(basis, chi) * (-1.0 / basis.width**2)))  # one divide, not P
+    return jnp.sum(jnp.exp(_log_features(basis, chi, 1.0 / basis.width**2)))
