@@ -3,9 +3,14 @@
 ``compensated=True`` carries a Kahan compensation term for the state update, which keeps
 float32 roundoff from growing with the number of steps (EQUATIONS notes: 3e-4 m at
 dt = 1e-3 uncompensated over 20 s).
+
+Also here: one Dormand-Prince 5(4) step with its error estimate and dense output, the
+building block of the shared-step adaptive engine (quavjax/mc/shared_step.py).
 """
 
 from __future__ import annotations
+
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -64,3 +69,68 @@ def integrate(f, y0, *, dt, n_steps, k0=0, compensated=False, unroll=1):
     carry = (jnp.asarray(k0, jnp.int32), y0, comp)
     (_, y, _), _ = jax.lax.scan(body, carry, None, length=n_steps, unroll=unroll)
     return y
+
+
+# --- Dormand-Prince 5(4) with its 4th-order dense output (Hairer, Norsett & Wanner, dopri5) ----
+
+_DP_C = (0.2, 0.3, 0.8, 8.0 / 9.0, 1.0)  # c2..c6 (c7 = 1)
+_DP_A = (
+    (0.2,),
+    (3.0 / 40.0, 9.0 / 40.0),
+    (44.0 / 45.0, -56.0 / 15.0, 32.0 / 9.0),
+    (19372.0 / 6561.0, -25360.0 / 2187.0, 64448.0 / 6561.0, -212.0 / 729.0),
+    (9017.0 / 3168.0, -355.0 / 33.0, 46732.0 / 5247.0, 49.0 / 176.0, -5103.0 / 18656.0),
+)
+_DP_B = (35.0 / 384.0, 0.0, 500.0 / 1113.0, 125.0 / 192.0, -2187.0 / 6784.0, 11.0 / 84.0)  # 5th order
+# b - b_hat (4th-order embedded solution), over k1..k7
+_DP_E = (71.0 / 57600.0, 0.0, -71.0 / 16695.0, 71.0 / 1920.0, -17253.0 / 339200.0, 22.0 / 525.0, -1.0 / 40.0)
+# dense output (continuous extension of order 4), over k1..k7
+_DP_D = (-12715105075.0 / 11282082432.0, 0.0, 87487479700.0 / 32700410799.0, -10690763975.0 / 1880347072.0,
+         701980252875.0 / 199316789632.0, -1453857185.0 / 822651844.0, 69997945.0 / 29380423.0)
+
+
+def _lincomb(coefs, ks, h):
+    """h * sum_i coefs_i ks_i over pytrees (zero coefficients skipped)."""
+    terms = [(c, k) for c, k in zip(coefs, ks) if c != 0.0]
+
+    def comb(*leaves):
+        out = terms[0][0] * leaves[0]
+        for (c, _), x in zip(terms[1:], leaves[1:]):
+            out = out + c * x
+        return h * out
+
+    return jax.tree.map(comb, *[k for _, k in terms])
+
+
+class Dopri5Step(NamedTuple):
+    y1: Any  # 5th-order solution at t + h
+    k7: Any  # f(t + h, y1): the next step's k1 (first same as last)
+    err: Any  # local error estimate y1 - y1_hat (4th order), a pytree like y
+    dense: Any  # (r1, r2, r3, r4, r5) for dense_eval
+
+
+def dopri5_step(f, t, y, h, k1) -> Dopri5Step:
+    """One Dormand-Prince 5(4) step from (t, y) with k1 = f(t, y) (FSAL: 6 new evaluations).
+    h may be an array broadcasting against the state leaves (one step per sample or shared)."""
+    ks = [k1]
+    for c, row in zip(_DP_C, _DP_A):
+        yi = jax.tree.map(jnp.add, y, _lincomb(row, ks, h))
+        # each stage is materialised: without the barrier XLA fuses (recomputes) the stages into
+        # every later consumer, and the step became 5x slower per evaluation than RK4's
+        ks.append(jax.lax.optimization_barrier(f(t + c * h, yi)))
+    y1 = jax.tree.map(jnp.add, y, _lincomb(_DP_B, ks, h))
+    k7 = f(t + h, y1)
+    ks.append(k7)
+    err = _lincomb(_DP_E, ks, h)
+    r2 = jax.tree.map(jnp.subtract, y1, y)
+    r3 = jax.tree.map(lambda a, d: h * a - d, k1, r2)
+    r4 = jax.tree.map(lambda d, b, c: d - h * b - c, r2, k7, r3)
+    r5 = _lincomb(_DP_D, ks, h)
+    return Dopri5Step(y1, k7, err, (y, r2, r3, r4, r5))
+
+
+def dense_eval(dense, theta):
+    """y(t + theta h), 0 <= theta <= 1, from Dopri5Step.dense (4th-order accurate)."""
+    r1, r2, r3, r4, r5 = dense
+    s = 1.0 - theta
+    return jax.tree.map(lambda a, b, c, d, e: a + theta * (b + s * (c + theta * (d + s * e))), r1, r2, r3, r4, r5)

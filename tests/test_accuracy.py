@@ -128,8 +128,12 @@ def test_diagonal_fast_path_does_not_change_the_closed_loop():
 def test_xla_configure_in_fresh_process():
     from quavjax import _xla
 
-    assert _xla.flags(2) == "--xla_cpu_experimental_ynn_fusion_type= --xla_force_host_platform_device_count=2"
-    assert _xla.flags(1, ynn_off=False) == ""
+    assert _xla.flags(2, wide_vectors=False) == "--xla_cpu_experimental_ynn_fusion_type= --xla_force_host_platform_device_count=2"
+    assert _xla.flags(2, wide_vectors=True) == ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_prefer_vector_width=512 "
+                                                "--xla_force_host_platform_device_count=2")
+    assert _xla.flags(1, ynn_off=False, wide_vectors=False) == ""
+    # the default follows the CPU
+    assert ("--xla_cpu_prefer_vector_width=512" in _xla.flags(1)) == _xla.has_avx512()
     with pytest.raises(ValueError, match="host_devices"):
         _xla.flags(0)
     # here JAX has started (or XLA_FLAGS is set): configure must not touch anything

@@ -16,6 +16,16 @@ batch runs in (float32 roundoff included), against a tight adaptive solve (SciPy
 rtol = atol = 1e-12, in float64) on a random subsample plus the stiffest samples, compared on
 every RK4 step (the finest grid there is, so the peak of the error is not missed).
 SciPy is needed only here and only when this function runs; it is imported lazily.
+With ``integrator="dopri5"`` the run being checked is the shared-step adaptive solver of
+``simulate_batch`` (the subsample solved as one block, states from the dense output on the
+metric grid dt); each sample's local error is controlled to the same tolerance alone or in a
+larger block (the block's step is the smallest any of its samples needs), so the subsample is
+a fair proxy.
+
+Disturbances: gusts and the measurement delay (smooth, deterministic) are in both the run and
+the reference when the batch sets them ("auto"); sensor noise is switched off for the check
+(a piecewise-constant random input that the reference solver cannot step across at 1e-12), and
+the result says so.
 """
 
 from __future__ import annotations
@@ -91,7 +101,7 @@ def _take(host: dict, idx, dtype) -> Params:
     return Params(**{f: jnp.asarray(v[idx], dtype=dtype) for f, v in host.items()})
 
 
-def _positions(sub: Params, *, t_final, dt, save_every, model, law, reference, basis, compensated):
+def _positions(sub: Params, *, t_final, dt, save_every, model, law, reference, basis, compensated, disturbance=None):
     """(k, T, 3) positions of the RK4 runs of the subsample, every `save_every` steps.
 
     One `sim.simulate` call per sample (its jit cache serves them all): simulate validates its
@@ -102,10 +112,33 @@ def _positions(sub: Params, *, t_final, dt, save_every, model, law, reference, b
         p = jax.tree.map(lambda a: a[i], sub)
         tr = sim.simulate(
             p, t_final=t_final, dt=dt, save_every=save_every, model=model, law=law,
-            reference=reference, basis=basis, compensated=compensated,
+            reference=reference, basis=basis, compensated=compensated, disturbance=disturbance,
         )
         out.append(np.asarray(tr.p, dtype=np.float64))
     return np.stack(out)
+
+
+def _positions_adaptive(sub: Params, *, t_final, dt, model, law, reference, basis, rtol, atol, max_steps,
+                        disturbance=None):
+    """(k, T, 3) positions on the grid dt of the shared-step dopri5 solve of the subsample (one
+    block), as simulate_batch(integrator="dopri5") computes them, and the block's step counts."""
+    from . import shared_step
+
+    setup = sim.make_setup(reference, basis, disturbance=disturbance)
+    n_steps = sim.steps_for(t_final, dt)
+    dtype = jnp.result_type(sub.kappa1)
+
+    @jax.jit
+    def run(p, rtol_, atol_):
+        return shared_step.block_solve(p, None, setup, jnp.asarray(np.inf, dtype), rtol_, atol_, dt=float(dt),
+                                       n_steps=n_steps, model=model, law=law, metrics=(), max_steps=max_steps,
+                                       every=1, record=lambda sig, y: y.p)
+
+    out, ps = run(sub, jnp.asarray(rtol, dtype), jnp.asarray(atol, dtype))
+    ps = np.asarray(ps, np.float64)
+    ok = np.asarray(out["status"]) == 0
+    ps[~ok] = np.nan  # a sample the solver could not finish counts as an infinite error
+    return ps, int(np.asarray(out["n_accepted"])[0]), int(np.asarray(out["n_rejected"])[0])
 
 
 def _check_common(tol, t_final, model, law):
@@ -228,7 +261,22 @@ def choose_dt(
 # --- checking against a tight adaptive solve -------------------------------------------------
 
 
-def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol):
+def _check_disturbance(params_batch, disturbance, dt):
+    """(disturbance Spec or None for the check, whether sensor noise was switched off)."""
+    if disturbance is None:
+        return None, False
+    if not (isinstance(disturbance, str) and disturbance == "auto"):
+        raise ValueError(f"disturbance must be 'auto' or None, got {disturbance!r}")
+    from .. import disturbance as dist_mod
+
+    spec = dist_mod.spec_for(params_batch, dt)
+    if spec is None or not spec.noise:
+        return spec, False
+    spec = dist_mod.Spec(n_gust=spec.n_gust, noise=False, delay=spec.delay)
+    return (spec if (spec.n_gust or spec.delay) else None), True
+
+
+def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol, disturbance=None):
     """(k, T, 3) positions of a DOP853 solve (float64) of the k samples stacked into one system
     (step control over all of them, so each sample is solved at least as tightly as alone)."""
     try:
@@ -240,7 +288,7 @@ def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, b
         ) from e
     from jax.flatten_util import ravel_pytree
 
-    setup = sim.make_setup(reference, basis)
+    setup = sim.make_setup(reference, basis, disturbance=disturbance)
     k = int(np.shape(sub64.kappa1)[0])
     p_first = jax.tree.map(lambda a: a[0], sub64)
     _, unravel = ravel_pytree(sim.initial_state(p_first, setup.basis, law, model=model, setup=setup))
@@ -263,12 +311,12 @@ def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, b
     return np.transpose(ys[:, :, :3], (1, 0, 2))  # State leaves flatten p first
 
 
-def _diffrax_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol):
+def _diffrax_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol, disturbance=None):
     try:
         import diffrax
     except ImportError as e:  # pragma: no cover
         raise ImportError("solver='diffrax' needs diffrax (pip install 'quavjax[adaptive]')") from e
-    setup = sim.make_setup(reference, basis)
+    setup = sim.make_setup(reference, basis, disturbance=disturbance)
 
     from jax.flatten_util import ravel_pytree
 
@@ -302,24 +350,43 @@ def check_accuracy(
     solver: str = "scipy",
     rtol: float = 1e-12,
     atol: float = 1e-12,
+    integrator: str = "rk4",
+    integrator_rtol: float = 1e-6,
+    integrator_atol=None,
+    max_steps: int = 100_000,
+    disturbance="auto",
 ) -> dict:
-    """Max position error [m] of RK4 at dt along the run, on a subsample, against a tight solve.
+    """Max position error [m] of the run's integrator along the run, on a subsample, against a
+    tight solve.
 
-    RK4 runs in `dtype` (default: JAX's default float, i.e. the dtype a batch would run in) with
+    integrator "rk4": RK4 at dt; "dopri5": the shared-step solver of simulate_batch at
+    integrator_rtol / integrator_atol (default = rtol of the run), sampled on the grid dt.
+    It runs in `dtype` (default: JAX's default float, i.e. the dtype a batch would run in) with
     `compensated` as given; the reference (solver 'scipy': DOP853, or 'diffrax': Dopri8) in
-    float64 at rtol/atol. Errors are measured at every RK4 step. Returns a JSON-able dict:
-    max_pos_error, worst_index (batch index), t_at_max, per-sample maxima, indices, settings.
+    float64 at rtol/atol. Errors are measured at every grid point (every RK4 step). disturbance:
+    "auto" (the batch's gusts and delay; noise off, see the module notes) or None. Returns a
+    JSON-able dict: max_pos_error, worst_index (batch index), t_at_max, per-sample maxima,
+    indices, settings.
     """
     _check_common(None, t_final, model, law)
     n_steps = sim.steps_for(t_final, dt)
     sim.check_choice("solver", solver, ("scipy", "diffrax"))
+    sim.check_choice("integrator", integrator, ("rk4", "dopri5"))
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     idx = pick_subsample(params_batch, subsample, seed)
     host = _host(params_batch)
     t0 = time.perf_counter()
-    kw = dict(t_final=t_final, model=model, law=law, reference=reference, basis=basis)
+    dist, noise_off = _check_disturbance(params_batch, disturbance, dt)
+    kw = dict(t_final=t_final, model=model, law=law, reference=reference, basis=basis, disturbance=dist)
+    steps = None
     with jax.enable_x64(dtype == jnp.float64):
-        rk4 = _positions(_take(host, idx, dtype), dt=dt, save_every=1, compensated=compensated, **kw)
+        if integrator == "dopri5":
+            i_atol = integrator_rtol if integrator_atol is None else integrator_atol
+            rk4, n_acc, n_rej = _positions_adaptive(_take(host, idx, dtype), dt=dt, rtol=integrator_rtol, atol=i_atol,
+                                                    max_steps=max_steps, **kw)
+            steps = {"accepted": n_acc, "rejected": n_rej}
+        else:
+            rk4 = _positions(_take(host, idx, dtype), dt=dt, save_every=1, compensated=compensated, **kw)
     t_eval = np.arange(n_steps + 1) * dt
     t_eval[-1] = min(t_eval[-1], t_final)
     with jax.enable_x64(True):
@@ -342,7 +409,10 @@ def check_accuracy(
         "dtype": str(dtype),
         "compensated": bool(compensated),
         "reference_solver": ("scipy DOP853" if solver == "scipy" else "diffrax Dopri8") + f" rtol={rtol:g} atol={atol:g} (float64)",
-        "grid": "every RK4 step",
+        "integrator": integrator if integrator == "rk4" else f"dopri5 shared step, rtol={integrator_rtol:g} atol={(integrator_rtol if integrator_atol is None else integrator_atol):g}",
+        "steps": steps,
+        "grid": "every RK4 step" if integrator == "rk4" else f"the metric grid dt = {float(dt):g} s (dense output)",
+        "disturbance": repr(dist) + (" (sensor noise off for the check)" if noise_off else ""),
         "subsample": "stiffest (max kappa1*kappa2), least damped (min kappa2), random (seed %d)" % seed,
         "seconds": round(time.perf_counter() - t0, 3),
     }

@@ -11,8 +11,12 @@ Per sample, the scan carry holds (k, y, Kahan term, metric carries, status, fail
 k the RK4 first stage evaluates ``sim.signals_and_rate(t_k, y_k)``; the same Signals feed the
 metrics (no second evaluation). After a failure the sample's state is frozen at its last good
 value and its metric updates stop, so NaN or inf never enters a metric carry.
-status: 0 ok, 1 diverged (some |state component| > blowup), 2 non-finite (state or signals);
+status: 0 ok, 1 diverged (some |state component| > blowup), 2 non-finite (state or signals),
+3 unfinished (integrator="dopri5" only: the block ran out of max_steps);
 fail_step: the step index k whose state failed (-1 if none).
+
+integrator="dopri5" replaces the per-sample RK4 scan by one shared-step adaptive solve per
+block (quavjax/mc/shared_step.py); dt is then the grid the metrics are sampled on.
 """
 
 from __future__ import annotations
@@ -36,14 +40,15 @@ from ..integrate import kahan_add, rk4_increment
 from ..params import VECTOR_FIELDS, Params, field_names
 from ..reference import describe
 from . import metrics as metrics_mod
-from . import store
+from . import shared_step, store
 from .. import disturbance as dist_mod
 from .metrics import Ctx
 from .progress import Progress
 from .results import Results, param_columns
 
-STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE = 0, 1, 2
-STATUS_NAMES = {0: "ok", 1: "diverged", 2: "non-finite"}
+STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE, STATUS_UNFINISHED = 0, 1, 2, 3
+STATUS_NAMES = {0: "ok", 1: "diverged", 2: "non-finite", 3: "unfinished"}
+INTEGRATORS = ("rk4", "dopri5")
 DEFAULT_CHUNK = 16384
 
 _MODELS = tuple(plant.MODELS)  # intermediary, ideal_attitude, full
@@ -154,34 +159,50 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
     return out
 
 
-_STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", "block", "mesh")
+_STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", "block", "mesh", "integrator",
+           "max_steps")
 
 
-def _blocked(fn, block):
-    """Apply a per-sample fn to a local batch in fixed blocks of ``block`` samples (lax.map over
-    blocks of vmap), so the compiled per-block code does not depend on the chunk size or on
-    how many devices share the chunk: that is what makes results bitwise independent of both."""
+def _blocked(block_fn, block):
+    """Apply block_fn (a block of ``block`` samples -> per-sample outputs) to a local batch, one
+    block after another (lax.map), so the compiled per-block code does not depend on the chunk
+    size or on how many devices share the chunk: that is what makes results bitwise independent
+    of both (for the shared-step integrator too: a block's step sequence depends only on it)."""
 
-    def local(params, extras, setup, blowup):
+    def local(params, extras, setup, blowup, tol):
         nloc = jax.tree.leaves(params)[0].shape[0]
         nb = nloc // block
         split = lambda x: x.reshape((nb, block) + x.shape[1:])  # noqa: E731
         pe = jax.tree.map(split, (params, extras))
-        out = jax.lax.map(lambda a: jax.vmap(fn, in_axes=(0, 0, None, None))(a[0], a[1], setup, blowup), pe)
+        out = jax.lax.map(lambda a: block_fn(a[0], a[1], setup, blowup, tol), pe)
         return jax.tree.map(lambda x: x.reshape((nloc,) + x.shape[2:]), out)
 
     return local
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
-def _run_chunk(params, extras, setup, blowup, *, dt, n_steps, model, law, metrics, compensated, unroll, block, mesh):
+def _block_fn(*, dt, n_steps, model, law, metrics, compensated, unroll, integrator, max_steps):
+    """(params, extras, setup, blowup, (rtol, atol)) of one block -> per-sample output dict."""
+    if integrator == "dopri5":
+        def adaptive(p, ex, setup, blowup, tol):
+            return shared_step.block_solve(p, ex, setup, blowup, tol[0], tol[1], dt=dt, n_steps=n_steps, model=model,
+                                           law=law, metrics=metrics, max_steps=max_steps)
+
+        return adaptive
     fn = functools.partial(
         _one_sample, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
         compensated=compensated, unroll=unroll,
     )
+    return lambda p, ex, setup, blowup, tol: jax.vmap(fn, in_axes=(0, 0, None, None))(p, ex, setup, blowup)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def _run_chunk(params, extras, setup, blowup, tol, *, dt, n_steps, model, law, metrics, compensated, unroll, block,
+               mesh, integrator, max_steps):
+    fn = _block_fn(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics, compensated=compensated,
+                   unroll=unroll, integrator=integrator, max_steps=max_steps)
     s, r = PartitionSpec("sample"), PartitionSpec()
-    local = jax.shard_map(_blocked(fn, block), mesh=mesh, in_specs=(s, s, r, r), out_specs=s, check_vma=False)
-    return local(params, extras, setup, blowup)
+    local = jax.shard_map(_blocked(fn, block), mesh=mesh, in_specs=(s, s, r, r, r), out_specs=s, check_vma=False)
+    return local(params, extras, setup, blowup, tol)
 
 
 def _tilt(a):
@@ -230,6 +251,14 @@ def _run_traces(params, extras, setup, blowup, *, dt, n_steps, model, law, compe
         return recs, carry[4], carry[5]
 
     return jax.vmap(one)(params, extras)
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "model", "law", "every", "max_steps"))
+def _run_traces_adaptive(params, extras, setup, blowup, tol, *, dt, n_steps, model, law, every, max_steps):
+    out, recs = shared_step.block_solve(params, extras, setup, blowup, tol[0], tol[1], dt=dt, n_steps=n_steps,
+                                        model=model, law=law, metrics=(), max_steps=max_steps, every=every,
+                                        record=lambda sig, y: _trace_record(sig, y, law))
+    return recs, out["status"], out["fail_step"]
 
 
 # --- host side -------------------------------------------------------------------------------
@@ -363,10 +392,14 @@ def simulate_batch(
     compensated: bool = False,
     unroll: int = 1,
     block_size: int = 1024,
+    integrator: str = "rk4",
+    rtol: float = 1e-6,
+    atol: Optional[float] = None,
+    max_steps: int = 100_000,
     meta: Optional[dict] = None,
     on_chunk=None,
 ) -> Results:
-    """Run every sample of a Params batch (leading axis N) by fixed-step RK4, streaming metrics.
+    """Run every sample of a Params batch (leading axis N), streaming metrics.
 
     t_final, dt, model, law, reference, basis, psi_star, compensated: as ``quavjax.simulate``.
     disturbance: "auto" (default: gusts / noise / delay compiled in iff some sample sets a field of
@@ -392,6 +425,12 @@ def simulate_batch(
       blocks of this size); results are bitwise independent of chunk_size and of the device
       count for a given block_size (and dtype, flags and machine). Capped at N.
     unroll: lax.scan unroll factor. meta: JSON-able dict stored in the metadata (seed, spec...).
+    integrator: "rk4" (fixed step dt, the default) or "dopri5": Dormand-Prince 5(4) with one
+      adaptive step per block of block_size samples (error <= rtol |y| + atol per state
+      component, max over the block's live samples; atol defaults to rtol); dt is then the grid
+      of the metrics (states from the dense output), max_steps the most steps (accepted +
+      rejected) per block, and the table gains the block's n_accepted / n_rejected counts.
+      Not with sensor noise or delay (piecewise-constant inputs defeat step control).
     on_chunk: optional callback(chunk_index, n_chunks) after each finished chunk.
     """
     t_start = time.perf_counter()
@@ -404,6 +443,15 @@ def simulate_batch(
         raise ValueError(f"blowup must be a number > 0, got {blowup!r}")
     if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
         raise ValueError(f"unroll must be an int >= 1, got {unroll!r}")
+    sim.check_choice("integrator", integrator, INTEGRATORS)
+    atol = rtol if atol is None else atol
+    for name, val in (("rtol", rtol), ("atol", atol)):
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {val!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+    if integrator == "dopri5" and compensated:
+        raise ValueError("compensated=True is for integrator='rk4' (Kahan-summed fixed steps); dopri5 controls its error")
     host, n = _host_batch(params_batch)
     host_ex = _host_extras(extras, n)
     devs = _local_devices(devices)
@@ -432,13 +480,17 @@ def simulate_batch(
     if isinstance(disturbance, str) and disturbance == "auto":
         disturbance = dist_mod.spec_for(params_batch, dt)
     setup = sim.make_setup(reference, basis, psi_star, disturbance)
+    if integrator == "dopri5" and setup.disturbance is not None and (setup.disturbance.noise or setup.disturbance.delay):
+        raise ValueError("integrator='dopri5' does not support sensor noise or delay (piecewise-constant "
+                         "inputs); use integrator='rk4' or a disturbance with gusts only")
     mesh = Mesh(np.asarray(devs), ("sample",))
     sharded = NamedSharding(mesh, PartitionSpec("sample"))
     replicated = NamedSharding(mesh, PartitionSpec())
     setup_d = jax.device_put(setup, replicated)
     blowup_d = jax.device_put(jnp.asarray(blowup, dtype), replicated)
+    tol_d = jax.device_put(jnp.asarray([rtol, atol], dtype), replicated)
     static = dict(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metric_objs,
-                  compensated=bool(compensated), unroll=unroll)
+                  compensated=bool(compensated), unroll=unroll, integrator=integrator, max_steps=max_steps)
     chunk_static = dict(static, block=block, mesh=mesh)
 
     config = {
@@ -448,8 +500,10 @@ def simulate_batch(
         "psi_star": float(np.asarray(psi_star)), "disturbance": repr(disturbance),
         "metrics": [repr(m) for m in metric_objs], "chunk_size": chunk, "n_chunks": n_chunks,
         "blowup": float(blowup), "compensated": bool(compensated), "unroll": unroll, "block_size": block,
-        "dtype": np.dtype(dtype).name,
+        "dtype": np.dtype(dtype).name, "integrator": integrator,
     }
+    if integrator == "dopri5":
+        config.update({"rtol": float(rtol), "atol": float(atol), "max_steps": max_steps, "metric_dt": dt})
 
     def chunk_inputs(i):
         lo, hi = i * chunk, min((i + 1) * chunk, n)
@@ -460,9 +514,11 @@ def simulate_batch(
 
     def launch(i):
         p, ex, lo, hi = chunk_inputs(i)
-        return _run_chunk(p, ex, setup_d, blowup_d, **chunk_static), lo, hi
+        return _run_chunk(p, ex, setup_d, blowup_d, tol_d, **chunk_static), lo, hi
 
     names = _output_names(host, host_ex, setup_d, blowup_d, dtype, static)
+    if integrator == "dopri5":
+        names += ["n_accepted", "n_rejected"]
 
     # resume
     st = None
@@ -538,14 +594,14 @@ def simulate_batch(
     if len(all_idx):
         traces = _collect_traces(all_idx, len(trace_idx), host, host_ex, setup_d, blowup_d, dtype, sharded, n_dev,
                                  dt=dt, n_steps=n_steps, model=model, law=law, compensated=bool(compensated),
-                                 every=every)
+                                 every=every, integrator=integrator, tol=tol_d, max_steps=max_steps)
 
     steady = (computed_samples * n_steps / (t_end - t_after_first)) if computed_samples and t_end > t_after_first else None
     metadata = {
         "config": config,
         "devices": [str(d) for d in devs],
         "n_devices": n_dev,
-        "columns": {"metrics": [k for k in names if k not in ("status", "fail_step")], "params": [k for k in param_columns(_take(host, slice(0, 1)), dtype)]},
+        "columns": {"metrics": [k for k in names if k not in ("status", "fail_step", "n_accepted", "n_rejected")], "params": [k for k in param_columns(_take(host, slice(0, 1)), dtype)]},
         "status_codes": STATUS_NAMES,
         "units": metrics_mod.UNITS,
         "settle_time": _settle_meta(metric_objs, t_final),
@@ -573,6 +629,7 @@ def _output_names(host, host_ex, setup, blowup, dtype, static) -> list[str]:
     p1 = Params(**{f: jax.ShapeDtypeStruct(np.shape(v)[1:], dtype) for f, v in host.items()})
     ex1 = None if host_ex is None else jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], x.dtype), host_ex)
     names = []
+    static = {k: v for k, v in static.items() if k not in ("integrator", "max_steps")}
 
     def f(p, ex):
         out = _one_sample(p, ex, setup, blowup, **static)
@@ -619,14 +676,19 @@ def _worst_indices(table, by, k) -> np.ndarray:
 
 
 def _collect_traces(idx, n_chosen, host, host_ex, setup_d, blowup_d, dtype, sharded, n_dev, *, dt, n_steps, model,
-                    law, compensated, every):
+                    law, compensated, every, integrator="rk4", tol=None, max_steps=None):
     m = len(idx)
     mp = -(-m // n_dev) * n_dev
     pidx = np.concatenate([idx, np.repeat(idx[-1:], mp - m)])
     p = jax.device_put(Params(**{f: jnp.asarray(v[pidx], dtype=dtype) for f, v in host.items()}), sharded)
     ex = None if host_ex is None else jax.device_put(jax.tree.map(lambda x: jnp.asarray(x[pidx]), host_ex), sharded)
-    recs, status, fstep = _run_traces(p, ex, setup_d, blowup_d, dt=dt, n_steps=n_steps, model=model, law=law,
-                                      compensated=compensated, every=every)
+    if integrator == "dopri5":  # one shared-step solve of the traced samples (not sharded: a few samples)
+        p, ex = jax.device_get(p), jax.device_get(ex)
+        recs, status, fstep = _run_traces_adaptive(p, ex, setup_d, blowup_d, tol, dt=dt, n_steps=n_steps, model=model,
+                                                   law=law, every=every, max_steps=max_steps)
+    else:
+        recs, status, fstep = _run_traces(p, ex, setup_d, blowup_d, dt=dt, n_steps=n_steps, model=model, law=law,
+                                          compensated=compensated, every=every)
     recs = {k: np.array(v[:m]) for k, v in recs.items()}
     status, fstep = np.asarray(status[:m]), np.asarray(fstep[:m])
     ks = np.arange(n_steps // every + 1) * every
