@@ -135,7 +135,7 @@ def _positions_adaptive(sub: Params, *, t_final, dt, model, law, reference, basi
                                        every=1, record=lambda sig, y: y.p)
 
     out, ps = run(sub, jnp.asarray(rtol, dtype), jnp.asarray(atol, dtype))
-    ps = np.asarray(ps, np.float64)
+    ps = np.array(ps, np.float64)
     ok = np.asarray(out["status"]) == 0
     ps[~ok] = np.nan  # a sample the solver could not finish counts as an infinite error
     return ps, int(np.asarray(out["n_accepted"])[0]), int(np.asarray(out["n_rejected"])[0])

@@ -89,8 +89,11 @@ class Results:
 
     def counts(self) -> dict:
         s = self.table["status"]
-        return {"n": int(s.size), "ok": int(np.sum(s == 0)), "diverged": int(np.sum(s == 1)),
-                "non_finite": int(np.sum(s == 2))}
+        out = {"n": int(s.size), "ok": int(np.sum(s == 0)), "diverged": int(np.sum(s == 1)),
+               "non_finite": int(np.sum(s == 2))}
+        if np.any(s == 3):  # integrator="dopri5" ran out of max_steps
+            out["unfinished"] = int(np.sum(s == 3))
+        return out
 
     def params(self, indices=None) -> Params:
         """The Params batch of the given rows (all by default), rebuilt from the table columns."""
@@ -208,7 +211,8 @@ def summary(results: Results, tol: Optional[float] = 0.05, metric: str = "max_e1
 
 def format_summary(s: dict) -> str:
     c = s["counts"]
-    lines = [f"samples {c['n']}: ok {c['ok']}, diverged {c['diverged']}, non-finite {c['non_finite']}"]
+    lines = [f"samples {c['n']}: ok {c['ok']}, diverged {c['diverged']}, non-finite {c['non_finite']}"
+             + (f", unfinished (max_steps) {c['unfinished']}" if c.get("unfinished") else "")]
     if "success" in s:
         sc = s["success"]
         lines.append(f"success ({sc['metric']} <= {sc['tol']}): {sc['successes']}/{sc['n']}")

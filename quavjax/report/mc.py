@@ -104,6 +104,9 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
         f"Tracking within {tol:g} m after t = {_fmt(settle)} s: "
         + stats.describe_rate(r_succ, "samples") + "."
     )
+    if counts.get("unfinished"):
+        verdicts.append(f"{counts['unfinished']} samples of {n} are unfinished: the adaptive integrator ran out of "
+                        "max_steps before t_final; they are left out of the statistics like failed ones.")
     if counts["diverged"] or counts["non_finite"]:
         verdicts.append(f"{counts['diverged']} diverged and {counts['non_finite']} non-finite samples of {n} "
                         "(kept in the table, left out of the statistics).")
@@ -226,7 +229,7 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
     order = np.lexsort((np.arange(n), key_val, key_fail))[: min(n_worst, n)]
     cols = ["sample", "status", metric] + drawn[:6]
     wrows = []
-    names = {0: "ok", 1: "diverged", 2: "non-finite"}
+    names = {0: "ok", 1: "diverged", 2: "non-finite", 3: "unfinished (max_steps)"}
     for i in order:
         st = int(t["status"][i])
         stxt = names.get(st, str(st)) + (f" at t = {_fmt(t['fail_time'][i])} s" if st else "")

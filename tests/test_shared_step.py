@@ -1,0 +1,132 @@
+"""The Dormand-Prince 5(4) step (order, error estimate, dense output) and the shared-step
+adaptive engine (simulate_batch(integrator="dopri5")): against RK4, failures, invariance."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+import quavjax.mc as mc
+from quavjax.integrate import dense_eval, dopri5_step
+
+from test_mc_engine import KW, NONFINITE, UNSTABLE, make_batch
+
+A = np.array([[-0.5, 2.0], [-2.0, -0.3]])
+Y0 = np.array([1.0, 0.0])
+
+
+def _exact(t):
+    return expm(A * t) @ Y0
+
+
+def _run_fixed(n, theta=0.37):
+    """n fixed DP5 steps over [0, 2] of y' = A y (float64): end error, max dense error at theta,
+    the first step's error estimate."""
+    with jax.enable_x64(True):
+        f = lambda t, y: jnp.asarray(A) @ y  # noqa: E731
+        h, y, t = 2.0 / n, jnp.asarray(Y0), 0.0
+        k1, dense_err, est0 = f(t, y), 0.0, None
+        for _ in range(n):
+            st = dopri5_step(f, t, y, h, k1)
+            est0 = float(np.max(np.abs(np.asarray(st.err)))) if est0 is None else est0
+            dense_err = max(dense_err, float(np.max(np.abs(np.asarray(dense_eval(st.dense, theta)) - _exact(t + theta * h)))))
+            y, k1, t = st.y1, st.k7, t + h
+        return float(np.max(np.abs(np.asarray(y) - _exact(2.0)))), dense_err, est0
+
+
+def test_dopri5_orders_against_the_matrix_exponential():
+    e = [_run_fixed(n) for n in (10, 20, 40)]
+    for a, b in zip(e, e[1:]):
+        assert 25 < a[0] / b[0] < 45  # 5th-order solution: error / 32 per halving
+        assert 22 < a[1] / b[1] < 45  # 4th-order dense output: local error O(h^5)
+        assert 22 < a[2] / b[2] < 45  # the local error estimate is O(h^5)
+    # and the values at theta = 0 and 1 are the step's ends
+    with jax.enable_x64(True):
+        f = lambda t, y: jnp.asarray(A) @ y  # noqa: E731
+        st = dopri5_step(f, 0.0, jnp.asarray(Y0), 0.1, f(0.0, jnp.asarray(Y0)))
+        np.testing.assert_allclose(dense_eval(st.dense, 0.0), Y0, atol=1e-15)
+        np.testing.assert_allclose(dense_eval(st.dense, 1.0), st.y1, atol=1e-15)
+
+
+AD = dict(KW, integrator="dopri5", rtol=1e-7, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return make_batch()
+
+
+@pytest.fixture(scope="module")
+def adaptive(batch):
+    return mc.simulate_batch(batch, **AD)
+
+
+def test_shared_step_agrees_with_rk4_and_flags_failures(batch, adaptive):
+    rk4 = mc.simulate_batch(batch, **{**KW, "dt": 0.001})  # fine RK4, sampled every step
+    st = adaptive.table["status"]
+    assert st[NONFINITE] == 2 and adaptive.table["fail_step"][NONFINITE] == 0
+    for i in UNSTABLE:
+        assert st[i] == 1 and 0 < adaptive.table["fail_step"][i] <= 50
+    ok = np.nonzero(st == 0)[0]
+    assert len(ok) == 37
+    # final_e1 and max_L2 do not depend on the grid (t_final; L2 peaks at t = 0): tight agreement
+    for k in ("final_e1", "max_L2", "max_adapt"):
+        np.testing.assert_allclose(adaptive.table[k][ok], rk4.table[k][ok], rtol=1e-4, atol=1e-6, err_msg=k)
+    # maxima on the 0.01 s grid are at most the 1 ms grid's, and close to them
+    for k in ("max_e1", "max_U", "max_thrust"):
+        a, b = adaptive.table[k][ok], rk4.table[k][ok]
+        assert np.all(a <= b * (1 + 1e-5) + 1e-7), k
+        np.testing.assert_allclose(a, b, rtol=0.05, err_msg=k)
+    n_acc = adaptive.table["n_accepted"]
+    assert np.all(n_acc > 0) and "n_accepted" not in adaptive.metric_names
+    assert adaptive.metadata["config"]["integrator"] == "dopri5"
+
+
+def test_shared_step_matches_rk4_on_the_same_grid(batch):
+    """Same metric grid (dt = 0.01): dopri5 at a tight tolerance vs RK4 at dt = 0.01 agree to RK4's
+    own truncation error, metric by metric (all metrics, also the windowed ones)."""
+    ad = mc.simulate_batch(batch, **{**AD, "rtol": 1e-9, "atol": 1e-11})
+    rk = mc.simulate_batch(batch, **KW)
+    ok = np.nonzero((ad.table["status"] == 0) & (rk.table["status"] == 0))[0]
+    for k in rk.metric_names:
+        if k in ("settling_time", "time_uz_nonpos"):
+            continue  # threshold crossings: may move by one grid point
+        np.testing.assert_allclose(ad.table[k][ok], rk.table[k][ok], rtol=2e-3, atol=1e-5, err_msg=k)
+
+
+def test_shared_step_chunk_size_invariance_bitwise(batch, adaptive):
+    other = mc.simulate_batch(batch, **{**AD, "chunk_size": 40})
+    for k in adaptive.metric_names + ["status", "fail_step", "n_accepted", "n_rejected"]:
+        np.testing.assert_array_equal(adaptive.table[k], other.table[k], err_msg=k)
+
+
+def test_shared_step_unfinished_and_validation(batch):
+    short = mc.simulate_batch(batch, **{**AD, "max_steps": 3})
+    st = short.table["status"]
+    assert np.all(st[st != 2] == 3) and short.counts()["unfinished"] == 39
+    assert mc.summary(short, tol=1.0)["metrics"]["rms_e1"]["count"] == 0  # unfinished stay out of the statistics
+    with pytest.raises(ValueError, match="integrator"):
+        mc.simulate_batch(batch, **{**KW, "integrator": "euler"})
+    with pytest.raises(ValueError, match="rtol"):
+        mc.simulate_batch(batch, **{**AD, "rtol": 0.0})
+    with pytest.raises(ValueError, match="max_steps"):
+        mc.simulate_batch(batch, **{**AD, "max_steps": 0})
+    with pytest.raises(ValueError, match="compensated"):
+        mc.simulate_batch(batch, **{**AD, "compensated": True})
+
+
+def test_shared_step_traces_and_accuracy_check(batch):
+    res = mc.simulate_batch(batch, **{**AD, "save_traces": [0, 3]})
+    tr = res.traces
+    assert tr["e1_norm"].shape == (2, 51)
+    np.testing.assert_allclose(tr["e1_norm"][:, -1], res.table["final_e1"][[0, 3]], rtol=1e-4)
+    good = [i for i in range(8) if i not in UNSTABLE and i != NONFINITE]  # stable samples
+    sub = jax.tree.map(lambda a: np.asarray(a)[good], batch)
+    with jax.enable_x64(True):
+        acc = mc.check_accuracy(sub, 0.01, t_final=0.5, subsample=4, integrator="dopri5", integrator_rtol=1e-6,
+                                integrator_atol=1e-8, dtype="float64")
+    assert acc["steps"]["accepted"] > 0 and "dopri5" in acc["integrator"]
+    assert 0 < acc["max_pos_error"] < 1e-5
