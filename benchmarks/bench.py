@@ -50,7 +50,7 @@ MIN_FLOPS_PER_SS, EXP_PER_SS = 650.0, 64.0
 # --------------------------------------------------------------------------- worker helpers
 
 
-def _setup_worker(dtype, devices, ynn_off=True):
+def _setup_worker(dtype, devices, ynn_off=True, wide_vectors=None):
     """XLA flags before JAX starts, then x64 if asked. Returns the jax module."""
     sys.path.insert(0, ROOT)
     sys.path.insert(0, HERE)
@@ -58,7 +58,7 @@ def _setup_worker(dtype, devices, ynn_off=True):
     if "XLA_FLAGS" not in os.environ:
         from quavjax import _xla
 
-        _xla.configure(host_devices=devices, ynn_off=ynn_off)
+        _xla.configure(host_devices=devices, ynn_off=ynn_off, wide_vectors=wide_vectors)
     import jax
 
     if dtype == "float64":
@@ -109,17 +109,47 @@ def _kernel_fn(jax, steps, dt, unroll, compensated=False):
     return jax.jit(jax.vmap(run_one, in_axes=(0, None)))
 
 
+def _block_for(n_local, cap=2048):
+    """The largest divisor of the per-device sample count that is <= cap (cache-sized blocks)."""
+    return max(d for d in range(1, min(n_local, cap) + 1) if n_local % d == 0)
+
+
+def _blocked_kernel_fn(jax, steps, dt, unroll, n, n_dev, cap=2048):
+    """The kernel as simulate_batch runs it: the sample axis split over the devices
+    (shard_map), each device looping (lax.map) over blocks of a cache-sized number of samples
+    (vmap of the scan), so a block's state and parameters stay in L2 for all its steps."""
+    from jax.sharding import PartitionSpec
+
+    one = _kernel_fn(jax, steps, dt, unroll)
+    block = _block_for(n // n_dev, cap)
+
+    def local(pb, setup):
+        m = jax.tree.leaves(pb)[0].shape[0]
+        sp = jax.tree.map(lambda x: x.reshape((m // block, block) + x.shape[1:]), pb)
+        out = jax.lax.map(lambda q: one(q, setup), sp)
+        return jax.tree.map(lambda x: x.reshape((m,) + x.shape[2:]), out)
+
+    mesh = jax.make_mesh((n_dev,), ("s",))
+    fn = jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec("s"), PartitionSpec()),
+                       out_specs=PartitionSpec("s"), check_vma=False)
+    return jax.jit(fn), block
+
+
 # --------------------------------------------------------------------------- workers
 
 
 def w_kernel(a):
-    jax = _setup_worker(a["dtype"], a["devices"], a.get("ynn_off", True))
+    jax = _setup_worker(a["dtype"], a["devices"], a.get("ynn_off", True), a.get("wide_vectors"))
     import workload
 
     from quavjax import sim
 
     n, steps = a["n"], a["steps"]
-    fn = _kernel_fn(jax, steps, 1e-3, a.get("unroll", 1))
+    n_dev = len(jax.devices())
+    if a.get("unblocked") or n % n_dev:
+        fn, block = _kernel_fn(jax, steps, 1e-3, a.get("unroll", 1)), None
+    else:
+        fn, block = _blocked_kernel_fn(jax, steps, 1e-3, a.get("unroll", 1), n, n_dev)
     pb = _shard(jax, workload.params_batch(n, seed=0))
     setup = sim.make_setup()
     t0 = time.perf_counter()
@@ -127,7 +157,7 @@ def w_kernel(a):
     compile_s = time.perf_counter() - t0
     wall, cpu, _ = _best(lambda: jax.block_until_ready(fn(pb, setup)), a.get("reps", 3))
     return {"rate": n * steps / wall, "wall_s": wall, "cpu_s": cpu, "compile_s": compile_s,
-            "devices": len(jax.devices()), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+            "devices": len(jax.devices()), "xla_flags": os.environ.get("XLA_FLAGS", ""), "block": block}
 
 
 def w_batch(a):
@@ -235,6 +265,7 @@ def w_floor(a):
     """FLOPs and exp per sample-step of the kernel (XLA cost analysis) and this machine's rates."""
     jax = _setup_worker(a["dtype"], a["devices"])
     import jax.numpy as jnp
+    import numpy as np
     import workload
 
     from quavjax import sim
@@ -272,15 +303,27 @@ def w_floor(a):
             y = y * jnp.asarray(s, dtype) + jnp.asarray(b, dtype)
         return y
 
-    for fn in (exps, fmas):
+    cs = [float(v) for v in np.asarray(c)]
+
+    @jax.jit
+    def exps_flat(x):  # 16 exp per element as 16 elementwise terms of one fusion (no row reduce)
+        out = jnp.exp(x * cs[0])
+        for ci in cs[1:]:
+            out = out + jnp.exp(x * ci)
+        return out
+
+    for fn in (exps, exps_flat, fmas):
         jax.block_until_ready(fn(x))
-    we, _, _ = _best(lambda: jax.block_until_ready(exps(x)), 5)
+    we_row, _, _ = _best(lambda: jax.block_until_ready(exps(x)), 5)
+    we_flat, _, _ = _best(lambda: jax.block_until_ready(exps_flat(x)), 5)
+    we = min(we_row, we_flat)  # the faster exp pattern sets the floor
     wf, _, _ = _best(lambda: jax.block_until_ready(fmas(x)), 5)
     exp_rate = 16 * m / we
     flop_rate = 128 * m / wf
     floor = 1.0 / (MIN_FLOPS_PER_SS / flop_rate + EXP_PER_SS / exp_rate)
     floor_xla = 1.0 / (flops / flop_rate + trans / exp_rate)
     return {"floor_xla_count": floor_xla, "flops_per_ss": flops, "transcendentals_per_ss": trans, "exp_rate": exp_rate,
+            "exp_rate_row_reduce": 16 * m / we_row, "exp_rate_flat": 16 * m / we_flat,
             "flop_rate": flop_rate, "floor": floor, "devices": len(jax.devices())}
 
 
@@ -335,6 +378,45 @@ def w_answer_quavjax(a):
             "answer_s": choose_s + run_s, "counts": res.counts(), "compensated": comp}
 
 
+def w_answer_quavjax_dopri5(a):
+    """simulate_batch(integrator="dopri5") at the loosest rtol (of a["rtols"]) whose
+    check_accuracy on the 16-sample subsample (as one block, metric grid a["grid_dt"]) meets tol."""
+    jax = _setup_worker(a["dtype"], a["devices"])
+    import workload
+
+    from quavjax.mc import accuracy, simulate_batch
+
+    n, t_final, tol, gdt = a["n"], a["t_final"], a["tol"], a["grid_dt"]
+    pb = workload.params_batch(n, seed=0)
+    chosen, tried = None, []
+    t0 = time.perf_counter()
+    for rtol in a["rtols"]:
+        chk = accuracy.check_accuracy(pb, gdt, t_final=t_final, subsample=16, seed=0, integrator="dopri5",
+                                      integrator_rtol=rtol)
+        tried.append((rtol, chk["max_pos_error"]))
+        if chk["max_pos_error"] <= tol:
+            chosen = (rtol, chk["max_pos_error"])
+            break
+    search_s = time.perf_counter() - t0
+    if chosen is None:
+        return {"error": f"no rtol in {a['rtols']} met {tol}", "tried": tried}
+    chunk = min(n, 16384)
+    kw = dict(t_final=t_final, dt=gdt, progress=False, chunk_size=chunk, integrator="dopri5", rtol=chosen[0],
+              block_size=a.get("block_size", 1024))
+    t0 = time.perf_counter()
+    simulate_batch(jax.tree.map(lambda x: x[:chunk], pb), **kw)  # compile
+    warm_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = simulate_batch(pb, **kw)
+    run_s = time.perf_counter() - t0
+    import numpy as np
+
+    return {"rtol": chosen[0], "achieved_error": chosen[1], "tried": tried, "search_s": search_s, "warm_s": warm_s,
+            "run_s": run_s, "answer_s": run_s, "counts": res.counts(),
+            "steps_median": float(np.median(res.table["n_accepted"] + res.table["n_rejected"])),
+            "steps_max": int(np.max(res.table["n_accepted"] + res.table["n_rejected"]))}
+
+
 def w_answer_diffrax(a):
     jax = _setup_worker(a["dtype"], a["devices"])
     import diffrax
@@ -351,7 +433,29 @@ def w_answer_diffrax(a):
     setup = sim.make_setup()
     grid = np.linspace(0.0, t_final, int(round(t_final / a["grid_dt"])) + 1)
 
+    def make_shared(saveat):
+        """The whole batch as one ODE: one step size, the max-norm error over every sample."""
+        def run(pb_, rtol):
+            y0, unravel = ravel_pytree(jax.vmap(lambda p: sim.initial_state(p, setup.basis, "scalar"))(pb_))
+            f = jax.vmap(lambda p, t, y: sim.vector_field(p, setup, model="intermediary", law="scalar")(t, y),
+                         in_axes=(0, None, 0))
+            sol = diffrax.diffeqsolve(
+                diffrax.ODETerm(lambda t, y, args: ravel_pytree(f(pb_, t, unravel(y)))[0]), diffrax.Tsit5(),
+                0.0, t_final, 1e-3, y0, saveat=saveat, max_steps=100_000, throw=False,
+                stepsize_controller=diffrax.PIDController(rtol=rtol, atol=rtol, norm=lambda x: jnp.max(jnp.abs(x))),
+            )
+            nst = sol.stats["num_accepted_steps"] + sol.stats["num_rejected_steps"]
+            if sol.ys.ndim == 2:  # (T, flat) -> (N, T, 3) positions (State flattens p first)
+                ys = jax.vmap(unravel)(sol.ys)
+                return jnp.swapaxes(ys.p, 0, 1), jnp.broadcast_to(nst, pb_.kappa1.shape)
+            return sol.ys, jnp.broadcast_to(nst, pb_.kappa1.shape)
+
+        return jax.jit(run)
+
     def make(saveat):
+        if a.get("shared"):
+            return make_shared(saveat)
+
         def one(p, rtol):
             f = sim.vector_field(p, setup, model="intermediary", law="scalar")
             y0, unravel = ravel_pytree(sim.initial_state(p, setup.basis, "scalar"))
@@ -496,6 +600,12 @@ def main(argv=None):
     bsteps = steps if quick else 500  # simulate_batch rows: fewer steps at N = 1e5 (labelled)
     extra = [
         ("kernel", dict(dtype="float32", n=big, steps=steps, devices=1, reps=1, label="1 device")),
+        ("kernel", dict(dtype="float32", n=big, steps=steps, devices=2, reps=1, unblocked=True,
+                        label="unblocked: one vmap(scan) over the device's whole share")),
+        ("kernel", dict(dtype="float32", n=big, steps=steps, devices=2, reps=1, wide_vectors=False,
+                        label="256-bit vectors (XLA's default width)")),
+        ("kernel", dict(dtype="float64", n=big, steps=steps, devices=2, reps=1, wide_vectors=False,
+                        label="256-bit vectors (XLA's default width)")),
         ("kernel", dict(dtype="float32", n=10000, steps=steps, devices=1, reps=1, ynn_off=False,
                         label="1 device, default XLA flags")),
         ("batch", dict(dtype="float32", n=big, steps=bsteps, devices=2, reps=1)),
@@ -517,7 +627,11 @@ def main(argv=None):
         answers += [q32, q64]
         if q32.get("achieved_error", 0) > tol:
             answers.append(run_worker("answer_quavjax", dict(dtype="float32", devices=2, tol=tol, compensated=True, **ans)))
+        answers.append(run_worker("answer_quavjax_dopri5", dict(dtype="float32", devices=2, tol=tol, grid_dt=0.01,
+                                                                rtols=[1e-4, 3e-5, 1e-5, 3e-6], **ans)))
         answers.append(run_worker("answer_diffrax", dict(dtype="float32", devices=1, tol=tol, grid_dt=0.005,
+                                                         rtols=[1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7], **ans)))
+        answers.append(run_worker("answer_diffrax", dict(dtype="float32", devices=1, tol=tol, grid_dt=0.005, shared=True,
                                                          rtols=[1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7], **ans)))
         dt = q64.get("dt") or q32.get("dt") or 1 / 120
         nn = 1000 if quick else 10000
@@ -574,9 +688,11 @@ def render(rows, answers, quick, stamp, ans):
             if "error" not in r:
                 floors[a["dtype"]] = r
             continue
-        name = {"kernel": "quavjax kernel (core step, jit(vmap(scan)))", "batch": "quavjax simulate_batch (metrics in carry)",
+        name = {"kernel": "quavjax kernel (core step; per device a loop over blocks of vmap(scan))", "batch": "quavjax simulate_batch (metrics in carry)",
                 "numpy": "NumPy vectorised RK4 (independent)", "scipy": "SciPy solve_ivp per sample",
                 "diffrax_rk4": "diffrax RK4 fixed step, vmapped"}[r["worker"]]
+        if r["worker"] == "kernel" and r.get("block") and not a.get("unblocked"):
+            name += f" [blocks of {r['block']}]"
         if a.get("label"):
             name += f" [{a['label']}]"
         if r["worker"] == "scipy":
@@ -625,7 +741,7 @@ def render(rows, answers, quick, stamp, ans):
     if answers:
         out += ["", f"## b. Time to answer: N = {ans['n']:,}, {ans['t_final']} s horizon, max position error <= 1e-4 m", "",
                 "Error: max over a 16-sample subsample (4 stiffest, 4 least damped, 8 random) and over every step "
-                "(diffrax: a 0.005 s grid of its dense output) of ||p - p_ref||, p_ref = SciPy DOP853 rtol = atol = 1e-12 (float64).", "",
+                "(quavjax dopri5: its 0.01 s metric grid, states from the dense output; diffrax: a 0.005 s grid of its dense output) of ||p - p_ref||, p_ref = SciPy DOP853 rtol = atol = 1e-12 (float64).", "",
                 "| method | dtype | setting | achieved error [m] | answer wall [s] | notes | peak RSS [MB] | load |",
                 "|---|---|---|---|---|---|---|---|"]
         for r in answers:
@@ -637,8 +753,12 @@ def render(rows, answers, quick, stamp, ans):
                 out.append(f"| quavjax choose_dt + simulate_batch{' (Kahan)' if r['compensated'] else ''} | {a['dtype']} | dt = {r['dt']:.5g} ({r['n_steps']} steps), est {r['est_error']:.2g} | "
                            f"{r['achieved_error']:.3g} | {r['answer_s']:.1f} | choose_dt {r['choose_s']:.1f} s + run {r['run_s']:.1f} s (compile: one chunk warmed first, {r['warm_s']:.1f} s); check {r['check_s']:.0f} s | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")
             elif r["worker"] == "answer_diffrax":
-                out.append(f"| diffrax Tsit5 vmapped (per-sample steps) | {a['dtype']} | rtol = atol = {r['rtol']:g} (loosest of {[t[0] for t in r['tried']]} meeting 1e-4) | "
+                kind = "whole batch as one ODE (one shared step)" if a.get("shared") else "vmapped (per-sample steps)"
+                out.append(f"| diffrax Tsit5 {kind} | {a['dtype']} | rtol = atol = {r['rtol']:g} (loosest of {[t[0] for t in r['tried']]} meeting 1e-4) | "
                            f"{r['achieved_error']:.3g} | {r['answer_s']:.1f} | steps median {r['steps_median']:.0f}, max {r['steps_max']}; final state only; rtol search {r['search_s']:.0f} s | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")
+            elif r["worker"] == "answer_quavjax_dopri5":
+                out.append(f"| quavjax simulate_batch(integrator='dopri5'), shared step per block of {a.get('block_size', 1024)} | {a['dtype']} | rtol = atol = {r['rtol']:g} (loosest of {[t[0] for t in r['tried']]} meeting 1e-4 by check_accuracy), metrics on a {a['grid_dt']} s grid | "
+                           f"{r['achieved_error']:.3g} | {r['answer_s']:.1f} | steps per block median {r['steps_median']:.0f}, max {r['steps_max']}; all default metrics; rtol search {r['search_s']:.0f} s; compile {r['warm_s']:.1f} s | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")
             elif r["worker"] == "answer_numpy":
                 out.append(f"| NumPy vectorised RK4 | float64 | quavjax's dt = {a['dt']:.5g} | (same RK4 as quavjax f64) | "
                            f"≈ {r['run_s'] * r['scale']:.0f} (scaled) | measured {r['run_s']:.1f} s at N = {a['n']:,}, x{r['scale']:.0f} | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")

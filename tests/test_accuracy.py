@@ -167,3 +167,14 @@ def test_solve_adaptive_matches_fine_rk4():
         adaptive.solve_adaptive(pb, t_final=0.5, solver="euler")
     with pytest.raises(ValueError, match="rtol"):
         adaptive.solve_adaptive(pb, t_final=0.5, rtol=0.0)
+
+
+def test_importing_quavjax_starts_no_backend():
+    """XLA flags can only be set before a backend starts: no quavjax import may start one
+    (a module-level jax.default_backend() or jnp array did once, and silently cost 2x)."""
+    code = ("import quavjax, quavjax.mc, quavjax.analysis, quavjax.report, quavjax.app.cli; "
+            "from quavjax import _xla; print(_xla.backend_started())")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == "False"

@@ -19,3 +19,25 @@ def test_tolerance_chooses_dt_and_the_achieved_error_is_reported(tmp_path):
     assert md["config"]["dt"] == choice["dt"] != 5e-3  # integrator.dt was not used
     assert 0 < acc["max_pos_error"] <= tol and len(acc["indices"]) == 4
     assert "Accuracy measured after the run" in (tmp_path / "report.md").read_text()
+
+
+def test_adaptive_integrator_from_the_command_line(tmp_path):
+    """integrator=dopri5: the Monte Carlo runs the shared-step solver, its achieved error is checked
+    with the same solver, and the other analyses refuse it with a clear message."""
+    import pytest
+
+    from quavjax.app.schema import ConfigError, validate
+
+    cfg = compose(["experiment=robustness", "mc.n_samples=16", "mc.save_traces=2", "mc.worst_traces=0",
+                   "mc.check_accuracy=4", "integrator=dopri5", "integrator.t_final=2.0", "integrator.rtol=1e-6",
+                   "jax.cache=false", "progress=false"])
+    run_experiment(cfg, str(tmp_path / "mc"))
+    md = json.loads((tmp_path / "mc" / "mc_results.json").read_text())
+    assert md["config"]["integrator"] == "dopri5" and md["config"]["rtol"] == 1e-6 and md["config"]["dt"] == 0.01
+    assert 0 < md["accuracy"]["max_pos_error"] < 1e-4
+    with pytest.raises(ConfigError, match="integrator.tol"):
+        validate(compose(["experiment=robustness", "integrator=dopri5", "integrator.tol=1e-4"]))
+    with pytest.raises(ConfigError, match="rtol"):
+        validate(compose(["experiment=robustness", "integrator=dopri5", "integrator.rtol=0"]))
+    with pytest.raises(ConfigError, match="Monte Carlo run"):
+        run_experiment(compose(["integrator=dopri5", "jax.cache=false", "progress=false"]), str(tmp_path / "paper"))

@@ -186,9 +186,12 @@ class Context:
     def law(self) -> str:
         return self.cfg["law"]["name"]
 
-    def sim_kwargs(self) -> dict:
+    def sim_kwargs(self, adaptive_ok: bool = False) -> dict:
         """The structural settings every simulating analysis takes."""
         it = self.cfg["integrator"]
+        if it.get("method", "rk4") != "rk4" and not adaptive_ok:
+            raise ConfigError(f"integrator.method={it['method']} is supported by the Monte Carlo run "
+                              "(experiment=robustness) only; use integrator.method=rk4 here")
         return dict(
             t_final=it["t_final"], dt=it["dt"], model=self.model, law=self.law,
             reference=self.reference, basis=self.basis, save_every=it["save_every"],
@@ -307,19 +310,25 @@ def _run_mc(ctx: Context):
         raise ConfigError(str(e)) from None
     m, tol = ctx.cfg["mc"], ctx.cfg["integrator"].get("tol")
     batch = mc.sample(spec, m["n_samples"], m["seed"], ctx.params, reference=ctx.reference)
-    kw = ctx.sim_kwargs()
+    kw = ctx.sim_kwargs(adaptive_ok=True)
     kw.pop("save_every", None)
     structural = {k: kw[k] for k in ("t_final", "model", "law", "reference", "basis")}
+    it = ctx.cfg["integrator"]
+    adaptive = {}
+    if it.get("method", "rk4") == "dopri5":  # dt is the metric grid; the step adapts per block
+        adaptive = dict(integrator="dopri5", rtol=float(it["rtol"]))
+        kw.pop("compensated", None)
     meta = {"seed": int(m["seed"]), "spec": spec.to_dict(), "design": spec.design}
     if tol is not None:  # the user asked for an accuracy, not a dt
         kw["dt"], info = mc.choose_dt(batch, tol, seed=m["seed"], return_info=True, **structural)
         meta["dt_choice"] = {"tol": tol, "dt": info.dt, "n_steps": info.n_steps, "est_error": info.est_error}
     kw.update(chunk_size=m["chunk_size"], save_traces=m["save_traces"], worst_traces=m["worst_traces"],
               out_dir=m["out_dir"], progress=ctx.cfg["progress"], meta=meta)
-    results = ctx.call(mc.simulate_batch, batch, _analysis="robustness", **kw, **ctx.options("robustness"))
+    results = ctx.call(mc.simulate_batch, batch, _analysis="robustness", **kw, **adaptive, **ctx.options("robustness"))
     if m["check_accuracy"]:  # the achieved error, measured after the run against a tight solve
-        acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"],
-                                compensated=kw["compensated"], **structural)
+        extra = ({"integrator": "dopri5", "integrator_rtol": adaptive["rtol"]} if adaptive
+                 else {"compensated": kw["compensated"]})
+        acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"], **extra, **structural)
         results.metadata["accuracy"] = {k: acc[k] for k in ("max_pos_error", "worst_index", "t_at_max", "indices")
                                         if k in acc}
         log.info("accuracy: max position error %.3g m against DOP853 on %d samples",

@@ -64,7 +64,9 @@ ParamsCfg = _params_schema()
 
 @dataclasses.dataclass
 class IntegratorCfg:
-    method: str = "rk4"  # fixed-step RK4 (the core integrator)
+    method: str = "rk4"  # fixed-step RK4 (the core integrator); "dopri5": shared-step adaptive
+    #                     Dormand-Prince 5(4) per block, Monte Carlo runs only (dt = the metric grid)
+    rtol: float = 1e-6  # dopri5 only: relative (= absolute) tolerance per state component
     dt: float = 5e-3  # [s]
     t_final: float = 20.0  # [s]
     save_dt: float = 0.02  # [s] spacing of saved trace points (the same times whatever dt)
@@ -166,7 +168,7 @@ _NONNEG = {"beta", "sigma"}
 _POSITIVE_OR_INF = {"thrust_max", "tilt_max"}
 
 PRECISIONS = ("float32", "float64")
-INTEGRATORS = ("rk4",)
+INTEGRATORS = ("rk4", "dopri5")
 FORMATS = ("html", "md", "json")
 
 
@@ -247,6 +249,12 @@ def _check_integrator(d: dict) -> dict:
         tol = _num("integrator.tol", d["tol"])
         if not (tol > 0 and math.isfinite(tol)):
             raise ConfigError(f"integrator.tol must be a finite number > 0 [m] or null, got {tol}")
+    rt = _num("integrator.rtol", d.get("rtol", 1e-6))
+    if not (math.isfinite(rt) and rt > 0):
+        raise ConfigError(f"integrator.rtol must be a finite number > 0, got {rt}")
+    if d["method"] == "dopri5" and d.get("tol") is not None:
+        raise ConfigError("integrator.tol (choose the RK4 step) does not apply to integrator.method=dopri5: "
+                          "set integrator.rtol instead")
     sdt = _num("integrator.save_dt", d["save_dt"])
     if not (sdt > 0 and math.isfinite(sdt)):
         raise ConfigError(f"integrator.save_dt must be a finite number > 0 [s], got {sdt}")
