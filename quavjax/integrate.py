@@ -89,6 +89,14 @@ _DP_D = (-12715105075.0 / 11282082432.0, 0.0, 87487479700.0 / 32700410799.0, -10
          701980252875.0 / 199316789632.0, -1453857185.0 / 822651844.0, 69997945.0 / 29380423.0)
 
 
+# the tableau as full (7, 7) rows (row i = the weights of stage i + 1; row 6 = b) and c (7,)
+_A_FULL = [[0.0] * 7 for _ in range(7)]
+for _i, _row in enumerate(_DP_A):
+    _A_FULL[_i + 1][: len(_row)] = list(_row)
+_A_FULL[6][:6] = list(_DP_B)
+_C_FULL = (0.0,) + _DP_C + (1.0,)
+
+
 def _lincomb(coefs, ks, h):
     """h * sum_i coefs_i ks_i over pytrees (zero coefficients skipped)."""
     terms = [(c, k) for c, k in zip(coefs, ks) if c != 0.0]
@@ -111,21 +119,33 @@ class Dopri5Step(NamedTuple):
 
 def dopri5_step(f, t, y, h, k1) -> Dopri5Step:
     """One Dormand-Prince 5(4) step from (t, y) with k1 = f(t, y) (FSAL: 6 new evaluations).
-    h may be an array broadcasting against the state leaves (one step per sample or shared)."""
-    ks = [k1]
-    for c, row in zip(_DP_C, _DP_A):
-        yi = jax.tree.map(jnp.add, y, _lincomb(row, ks, h))
-        # each stage is materialised: without the barrier XLA fuses (recomputes) the stages into
-        # every later consumer, and the step became 5x slower per evaluation than RK4's
-        ks.append(jax.lax.optimization_barrier(f(t + c * h, yi)))
-    y1 = jax.tree.map(jnp.add, y, _lincomb(_DP_B, ks, h))
+    h may be an array broadcasting against the state leaves (one step per sample or shared).
+
+    Stages 2-6 run as a loop (lax.fori_loop over a stacked (7, ...) buffer of the k's), so the
+    compiled loop body holds one evaluation of f: XLA CPU compiles the six stages written out
+    into fusions that ran 2-4x slower per evaluation (measured, benchmarks/ and the notes)."""
+    dtype = jax.tree.leaves(y)[0].dtype
+    a = jnp.asarray(_A_FULL, dtype)
+    c = jnp.asarray(_C_FULL, dtype)
+    K0 = jax.tree.map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k1)
+
+    def comb(row, K):  # h * sum_j row_j K_j over the stage axis
+        return jax.tree.map(lambda Kk: h * jnp.tensordot(row, Kk, axes=1), K)
+
+    def stage(i, K):
+        yi = jax.tree.map(jnp.add, y, comb(a[i], K))
+        ki = f(t + c[i] * h, yi)
+        return jax.tree.map(lambda Kk, kk: Kk.at[i].set(kk), K, ki)
+
+    K = jax.lax.fori_loop(1, 6, stage, K0)
+    y1 = jax.tree.map(jnp.add, y, comb(a[6], K))
     k7 = f(t + h, y1)
-    ks.append(k7)
-    err = _lincomb(_DP_E, ks, h)
+    K = jax.tree.map(lambda Kk, kk: Kk.at[6].set(kk), K, k7)
+    err = comb(jnp.asarray(_DP_E, dtype), K)
     r2 = jax.tree.map(jnp.subtract, y1, y)
-    r3 = jax.tree.map(lambda a, d: h * a - d, k1, r2)
-    r4 = jax.tree.map(lambda d, b, c: d - h * b - c, r2, k7, r3)
-    r5 = _lincomb(_DP_D, ks, h)
+    r3 = jax.tree.map(lambda a_, d: h * a_ - d, k1, r2)
+    r4 = jax.tree.map(lambda d, b, c_: d - h * b - c_, r2, k7, r3)
+    r5 = comb(jnp.asarray(_DP_D, dtype), K)
     return Dopri5Step(y1, k7, err, (y, r2, r3, r4, r5))
 
 
