@@ -570,7 +570,7 @@ def plan(quick):
     for dtype, ns in (("float32", Ns), ("float64", Ns64)):
         for n in ns:
             st = steps if n < 1_000_000 else 200
-            kern.append(("kernel", dict(dtype=dtype, n=n, steps=st, devices=ndev, reps=3 if n <= 10000 else 1)))
+            kern.append(("kernel", dict(dtype=dtype, n=n, steps=st, devices=ndev, reps=3 if n <= 100000 else 1)))
     return kern, ans, steps
 
 
@@ -627,8 +627,9 @@ def main(argv=None):
         answers += [q32, q64]
         if q32.get("achieved_error", 0) > tol:
             answers.append(run_worker("answer_quavjax", dict(dtype="float32", devices=2, tol=tol, compensated=True, **ans)))
-        answers.append(run_worker("answer_quavjax_dopri5", dict(dtype="float32", devices=2, tol=tol, grid_dt=0.01,
-                                                                rtols=[1e-4, 3e-5, 1e-5, 3e-6], **ans)))
+        for gdt in (0.01, 0.05):
+            answers.append(run_worker("answer_quavjax_dopri5", dict(dtype="float32", devices=2, tol=tol, grid_dt=gdt,
+                                                                    rtols=[1e-4, 3e-5, 1e-5, 3e-6], **ans)))
         answers.append(run_worker("answer_diffrax", dict(dtype="float32", devices=1, tol=tol, grid_dt=0.005,
                                                          rtols=[1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7], **ans)))
         answers.append(run_worker("answer_diffrax", dict(dtype="float32", devices=1, tol=tol, grid_dt=0.005, shared=True,
@@ -741,7 +742,7 @@ def render(rows, answers, quick, stamp, ans):
     if answers:
         out += ["", f"## b. Time to answer: N = {ans['n']:,}, {ans['t_final']} s horizon, max position error <= 1e-4 m", "",
                 "Error: max over a 16-sample subsample (4 stiffest, 4 least damped, 8 random) and over every step "
-                "(quavjax dopri5: its 0.01 s metric grid, states from the dense output; diffrax: a 0.005 s grid of its dense output) of ||p - p_ref||, p_ref = SciPy DOP853 rtol = atol = 1e-12 (float64).", "",
+                "(quavjax dopri5: its metric grid, states from the dense output; diffrax: a 0.005 s grid of its dense output) of ||p - p_ref||, p_ref = SciPy DOP853 rtol = atol = 1e-12 (float64).", "",
                 "| method | dtype | setting | achieved error [m] | answer wall [s] | notes | peak RSS [MB] | load |",
                 "|---|---|---|---|---|---|---|---|"]
         for r in answers:
