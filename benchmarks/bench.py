@@ -129,6 +129,8 @@ def _blocked_kernel_fn(jax, steps, dt, unroll, n, n_dev, cap=2048):
         out = jax.lax.map(lambda q: one(q, setup), sp)
         return jax.tree.map(lambda x: x.reshape((m,) + x.shape[2:]), out)
 
+    if n_dev == 1:
+        return jax.jit(local), block
     mesh = jax.make_mesh((n_dev,), ("s",))
     fn = jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec("s"), PartitionSpec()),
                        out_specs=PartitionSpec("s"), check_vma=False)
