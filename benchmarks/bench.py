@@ -389,11 +389,12 @@ def w_answer_quavjax_dopri5(a):
     from quavjax.mc import accuracy, simulate_batch
 
     n, t_final, tol, gdt = a["n"], a["t_final"], a["tol"], a["grid_dt"]
+    final_only = gdt is None  # the same output as the diffrax rows: the state at t_final only
     pb = workload.params_batch(n, seed=0)
     chosen, tried = None, []
     t0 = time.perf_counter()
     for rtol in a["rtols"]:
-        chk = accuracy.check_accuracy(pb, gdt, t_final=t_final, subsample=16, seed=0, integrator="dopri5",
+        chk = accuracy.check_accuracy(pb, 0.01 if final_only else gdt, t_final=t_final, subsample=16, seed=0, integrator="dopri5",
                                       integrator_rtol=rtol)
         tried.append((rtol, chk["max_pos_error"]))
         if chk["max_pos_error"] <= tol:
@@ -403,8 +404,10 @@ def w_answer_quavjax_dopri5(a):
     if chosen is None:
         return {"error": f"no rtol in {a['rtols']} met {tol}", "tried": tried}
     chunk = min(n, 16384)
-    kw = dict(t_final=t_final, dt=gdt, progress=False, chunk_size=chunk, integrator="dopri5", rtol=chosen[0],
-              block_size=a.get("block_size", 1024))
+    kw = dict(t_final=t_final, dt=t_final if final_only else gdt, progress=False, chunk_size=chunk,
+              integrator="dopri5", rtol=chosen[0], block_size=a.get("block_size", 1024))
+    if final_only:
+        kw["metrics"] = ["final_e1"]
     t0 = time.perf_counter()
     simulate_batch(jax.tree.map(lambda x: x[:chunk], pb), **kw)  # compile
     warm_s = time.perf_counter() - t0
@@ -581,6 +584,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="smoke version: small N, short horizons")
     ap.add_argument("--out", default=os.path.join(HERE, "results"))
     ap.add_argument("--skip-answer", action="store_true", help="only part a")
+    ap.add_argument("--skip-kernel", action="store_true", help="only part b")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--args", help=argparse.SUPPRESS)
     ns = ap.parse_args(argv)
@@ -595,7 +599,10 @@ def main(argv=None):
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     print(f"quavjax benchmark ({'quick' if quick else 'full'}), {stamp}, load {os.getloadavg()}", flush=True)
     rows = []
-    print("a. kernel throughput", flush=True)
+    if ns.skip_kernel:
+        kern = []
+    else:
+        print("a. kernel throughput", flush=True)
     for name, args in kern:
         rows.append(run_worker(name, args))
     big = 10000 if quick else 100000
@@ -618,7 +625,7 @@ def main(argv=None):
         ("floor", dict(dtype="float32", devices=2)),
         ("floor", dict(dtype="float64", devices=2)),
     ]
-    for name, args in extra:
+    for name, args in ([] if ns.skip_kernel else extra):
         rows.append(run_worker(name, args))
     answers = []
     if not ns.skip_answer:
@@ -629,7 +636,7 @@ def main(argv=None):
         answers += [q32, q64]
         if q32.get("achieved_error", 0) > tol:
             answers.append(run_worker("answer_quavjax", dict(dtype="float32", devices=2, tol=tol, compensated=True, **ans)))
-        for gdt in (0.01, 0.05):
+        for gdt in (0.01, 0.05, None):  # None: the final state only (diffrax's output below)
             answers.append(run_worker("answer_quavjax_dopri5", dict(dtype="float32", devices=2, tol=tol, grid_dt=gdt,
                                                                     rtols=[1e-4, 3e-5, 1e-5, 3e-6], **ans)))
         answers.append(run_worker("answer_diffrax", dict(dtype="float32", devices=1, tol=tol, grid_dt=0.005,
@@ -760,12 +767,16 @@ def render(rows, answers, quick, stamp, ans):
                 out.append(f"| diffrax Tsit5 {kind} | {a['dtype']} | rtol = atol = {r['rtol']:g} (loosest of {[t[0] for t in r['tried']]} meeting 1e-4) | "
                            f"{r['achieved_error']:.3g} | {r['answer_s']:.1f} | steps median {r['steps_median']:.0f}, max {r['steps_max']}; final state only; rtol search {r['search_s']:.0f} s | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")
             elif r["worker"] == "answer_quavjax_dopri5":
-                out.append(f"| quavjax simulate_batch(integrator='dopri5'), shared step per block of {a.get('block_size', 1024)} | {a['dtype']} | rtol = atol = {r['rtol']:g} (loosest of {[t[0] for t in r['tried']]} meeting 1e-4 by check_accuracy), metrics on a {a['grid_dt']} s grid | "
-                           f"{r['achieved_error']:.3g} | {r['answer_s']:.1f} | steps per block median {r['steps_median']:.0f}, max {r['steps_max']}; all default metrics; rtol search {r['search_s']:.0f} s; compile {r['warm_s']:.1f} s | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")
+                grid = ("the final state only (as diffrax below), error checked on a 0.01 s grid" if a["grid_dt"] is None
+                        else f"metrics on a {a['grid_dt']} s grid")
+                what = "final_e1 only" if a["grid_dt"] is None else "all default metrics"
+                out.append(f"| quavjax simulate_batch(integrator='dopri5'), shared step per block of {a.get('block_size', 1024)} | {a['dtype']} | rtol = atol = {r['rtol']:g} (loosest of {[t[0] for t in r['tried']]} meeting 1e-4 by check_accuracy), {grid} | "
+                           f"{r['achieved_error']:.3g} | {r['answer_s']:.1f} | steps per block median {r['steps_median']:.0f}, max {r['steps_max']}; {what}; rtol search {r['search_s']:.0f} s; compile {r['warm_s']:.1f} s | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")
             elif r["worker"] == "answer_numpy":
                 out.append(f"| NumPy vectorised RK4 | float64 | quavjax's dt = {a['dt']:.5g} | (same RK4 as quavjax f64) | "
                            f"≈ {r['run_s'] * r['scale']:.0f} (scaled) | measured {r['run_s']:.1f} s at N = {a['n']:,}, x{r['scale']:.0f} | {r['peak_rss_mb']:.0f} | {r['load_before']:.1f}/{r['load_after']:.1f} |")
-    out += ["", "Each row ran in its own process. Command: `python benchmarks/bench.py" + (" --quick" if quick else "") + "`.", ""]
+    flags = " ".join(a for a in sys.argv[1:] if a in ("--quick", "--skip-answer", "--skip-kernel"))
+    out += ["", "Each row ran in its own process. Command: `" + " ".join(["python benchmarks/bench.py"] + ([flags] if flags else [])) + "`.", ""]
     return "\n".join(out)
 
 

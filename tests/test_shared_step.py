@@ -11,6 +11,7 @@ from scipy.linalg import expm
 
 import quavjax.mc as mc
 from quavjax.integrate import dense_eval, dopri5_step
+from quavjax.params import Params, field_names
 
 from test_mc_engine import KW, NONFINITE, UNSTABLE, make_batch
 
@@ -130,3 +131,23 @@ def test_shared_step_traces_and_accuracy_check(batch):
                                 integrator_atol=1e-8, dtype="float64")
     assert acc["steps"]["accepted"] > 0 and "dopri5" in acc["integrator"]
     assert 0 < acc["max_pos_error"] < 1e-5
+
+
+def test_shared_step_with_gusts_and_delay_noise_refused():
+    """Gusts and the measurement delay are smooth: dopri5 handles them and agrees with fine RK4;
+    sensor noise (piecewise constant) is refused with a clear message."""
+    base = make_batch()
+    keep = [i for i in range(12) if i not in UNSTABLE and i != NONFINITE]
+    cols = {f: np.asarray(getattr(base, f))[keep] for f in field_names()}
+    n = len(keep)
+    cols["gust_std"] = np.tile([0.5, 0.3, 0.2], (n, 1))
+    cols["delay"] = np.full(n, 0.02)
+    b = Params(**cols)
+    kw = dict(KW, t_final=0.5)
+    ad = mc.simulate_batch(b, **{**kw, "integrator": "dopri5", "rtol": 1e-7, "atol": 1e-9})
+    rk = mc.simulate_batch(b, **{**kw, "dt": 0.001})
+    assert np.all(ad.table["status"] == 0)
+    np.testing.assert_allclose(ad.table["final_e1"], rk.table["final_e1"], rtol=1e-4, atol=1e-6)
+    cols["noise_p"] = np.full((n, 3), 0.01)
+    with pytest.raises(ValueError, match="sensor noise"):
+        mc.simulate_batch(Params(**cols), **{**kw, "integrator": "dopri5"})

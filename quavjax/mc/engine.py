@@ -430,7 +430,8 @@ def simulate_batch(
       component, max over the block's live samples; atol defaults to rtol); dt is then the grid
       of the metrics (states from the dense output), max_steps the most steps (accepted +
       rejected) per block, and the table gains the block's n_accepted / n_rejected counts.
-      Not with sensor noise or delay (piecewise-constant inputs defeat step control).
+      Not with sensor noise (a piecewise-constant random input defeats step control); gusts and
+      the measurement delay are fine.
     on_chunk: optional callback(chunk_index, n_chunks) after each finished chunk.
     """
     t_start = time.perf_counter()
@@ -480,9 +481,9 @@ def simulate_batch(
     if isinstance(disturbance, str) and disturbance == "auto":
         disturbance = dist_mod.spec_for(params_batch, dt)
     setup = sim.make_setup(reference, basis, psi_star, disturbance)
-    if integrator == "dopri5" and setup.disturbance is not None and (setup.disturbance.noise or setup.disturbance.delay):
-        raise ValueError("integrator='dopri5' does not support sensor noise or delay (piecewise-constant "
-                         "inputs); use integrator='rk4' or a disturbance with gusts only")
+    if integrator == "dopri5" and setup.disturbance is not None and setup.disturbance.noise:
+        raise ValueError("integrator='dopri5' does not support sensor noise (a piecewise-constant random input); "
+                         "use integrator='rk4', or switch the noise fields off")
     mesh = Mesh(np.asarray(devs), ("sample",))
     sharded = NamedSharding(mesh, PartitionSpec("sample"))
     replicated = NamedSharding(mesh, PartitionSpec())

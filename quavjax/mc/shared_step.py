@@ -60,7 +60,6 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
     dtype = jnp.result_type(params.kappa1)
     t_final = n_steps * dt
     B = params.kappa1.shape[0]
-    ctxs = Ctx(params, extras, dt, n_steps)
 
     def rate_one(p, t, y):
         return sim.signals_and_rate(t, y, p, setup, model=model, law=law)
@@ -193,5 +192,4 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
     out["fail_step"] = fstep
     out["n_accepted"] = jnp.broadcast_to(n_acc, (B,))
     out["n_rejected"] = jnp.broadcast_to(n_rej, (B,))
-    del ctxs
     return (out, rec) if every is not None else out
