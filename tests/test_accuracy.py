@@ -178,3 +178,18 @@ def test_importing_quavjax_starts_no_backend():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[-1] == "False"
+
+
+def test_choose_dt_and_check_see_the_gusts():
+    """With gusts in the batch, choose_dt's step doubling and check_accuracy's reference both
+    include them ("auto"), and the chosen dt meets the tolerance on the disturbed loop."""
+    pb = broadcast_batch(paper_params(), 4).replace(
+        kappa1=jnp.asarray([2.0, 5.0, 10.0, 20.0]), kappa2=jnp.asarray([4.0, 8.0, 12.0, 16.0]),
+        gust_std=jnp.asarray(np.tile([3.0, 2.0, 1.0], (4, 1))))
+    tol = 1e-4
+    with jax.enable_x64(True):
+        dt_on, info_on = accuracy.choose_dt(pb, tol, t_final=2.0, subsample=4, return_info=True)
+        _, info_off = accuracy.choose_dt(pb, tol, t_final=2.0, subsample=4, return_info=True, disturbance=None)
+        assert info_on.history != info_off.history  # the gusts changed the estimate
+        chk = accuracy.check_accuracy(pb, dt_on, t_final=2.0, subsample=4, dtype="float64")
+    assert "n_gust" in chk["disturbance"] and 0 < chk["max_pos_error"] <= tol

@@ -23,9 +23,9 @@ larger block (the block's step is the smallest any of its samples needs), so the
 a fair proxy.
 
 Disturbances: gusts and the measurement delay (smooth, deterministic) are in both the run and
-the reference when the batch sets them ("auto"); sensor noise is switched off for the check
-(a piecewise-constant random input that the reference solver cannot step across at 1e-12), and
-the result says so.
+the reference when the batch sets them ("auto"), and in choose_dt's step doubling; sensor noise
+is switched off for both (a piecewise-constant random input that the reference solver cannot
+step across at 1e-12), and check_accuracy's result says so.
 """
 
 from __future__ import annotations
@@ -198,9 +198,13 @@ def choose_dt(
     safety: float = 0.5,
     max_steps: int = 10_000_000,
     return_info: bool = False,
+    disturbance="auto",
 ):
     """The largest RK4 step dt = t_final / n whose estimated max position error along the run
     is <= tol [m], by step doubling on a subsample (see the module docstring).
+
+    disturbance: "auto" (the batch's gusts and measurement delay are in the estimate; sensor
+    noise is left out, as in check_accuracy) or None (the undisturbed loop).
 
     The estimate is of the truncation error, computed in float64; in float32 roundoff adds to it
     (check with `check_accuracy`, or run with compensated=True). Returns dt (float), or a
@@ -211,6 +215,7 @@ def choose_dt(
         raise ValueError(f"safety must be in (0, 1], got {safety!r}")
     idx = pick_subsample(params_batch, subsample, seed)
     host = _host(params_batch)
+    dist, _ = _check_disturbance(params_batch, disturbance, None)
     history = []
     with jax.enable_x64(True):
         sub = _take(host, idx, jnp.float64)
@@ -221,7 +226,7 @@ def choose_dt(
         n = max(1, math.ceil(t_final * max(lam, 1.0) / 0.5))
         best = None  # (n, est) of the passing candidate with fewest steps
         fail_max = 0  # most steps known to fail
-        setup = sim.make_setup(reference, basis)
+        setup = sim.make_setup(reference, basis, disturbance=dist)
         tried = set()
         for _ in range(16):
             est = _doubling_error(sub, setup, n, t_final, model=model, law=law)
