@@ -97,19 +97,6 @@ _A_FULL[6][:6] = list(_DP_B)
 _C_FULL = (0.0,) + _DP_C + (1.0,)
 
 
-def _lincomb(coefs, ks, h):
-    """h * sum_i coefs_i ks_i over pytrees (zero coefficients skipped)."""
-    terms = [(c, k) for c, k in zip(coefs, ks) if c != 0.0]
-
-    def comb(*leaves):
-        out = terms[0][0] * leaves[0]
-        for (c, _), x in zip(terms[1:], leaves[1:]):
-            out = out + c * x
-        return h * out
-
-    return jax.tree.map(comb, *[k for _, k in terms])
-
-
 class Dopri5Step(NamedTuple):
     y1: Any  # 5th-order solution at t + h
     k7: Any  # f(t + h, y1): the next step's k1 (first same as last)

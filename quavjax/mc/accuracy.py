@@ -118,23 +118,28 @@ def _positions(sub: Params, *, t_final, dt, save_every, model, law, reference, b
     return np.stack(out)
 
 
+def _record_position(sig, y):
+    return y.p
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "model", "law", "max_steps"))
+def _adaptive_positions_kernel(sub, setup, rtol, atol, *, dt, n_steps, model, law, max_steps):
+    from . import shared_step
+
+    blowup = jnp.asarray(np.inf, jnp.result_type(sub.kappa1))
+    return shared_step.block_solve(sub, None, setup, blowup, rtol, atol, dt=dt, n_steps=n_steps, model=model, law=law,
+                                   metrics=(), max_steps=max_steps, every=1, record=_record_position)
+
+
 def _positions_adaptive(sub: Params, *, t_final, dt, model, law, reference, basis, rtol, atol, max_steps,
                         disturbance=None):
     """(k, T, 3) positions on the grid dt of the shared-step dopri5 solve of the subsample (one
-    block), as simulate_batch(integrator="dopri5") computes them, and the block's step counts."""
-    from . import shared_step
-
+    block), as simulate_batch(integrator="dopri5") computes them, and the block's step counts.
+    One compiled kernel serves every rtol (an rtol search does not recompile)."""
     setup = sim.make_setup(reference, basis, disturbance=disturbance)
-    n_steps = sim.steps_for(t_final, dt)
     dtype = jnp.result_type(sub.kappa1)
-
-    @jax.jit
-    def run(p, rtol_, atol_):
-        return shared_step.block_solve(p, None, setup, jnp.asarray(np.inf, dtype), rtol_, atol_, dt=float(dt),
-                                       n_steps=n_steps, model=model, law=law, metrics=(), max_steps=max_steps,
-                                       every=1, record=lambda sig, y: y.p)
-
-    out, ps = run(sub, jnp.asarray(rtol, dtype), jnp.asarray(atol, dtype))
+    out, ps = _adaptive_positions_kernel(sub, setup, jnp.asarray(rtol, dtype), jnp.asarray(atol, dtype), dt=float(dt),
+                                         n_steps=sim.steps_for(t_final, dt), model=model, law=law, max_steps=max_steps)
     ps = np.array(ps, np.float64)
     ok = np.asarray(out["status"]) == 0
     ps[~ok] = np.nan  # a sample the solver could not finish counts as an infinite error

@@ -681,13 +681,13 @@ def _collect_traces(idx, n_chosen, host, host_ex, setup_d, blowup_d, dtype, shar
     m = len(idx)
     mp = -(-m // n_dev) * n_dev
     pidx = np.concatenate([idx, np.repeat(idx[-1:], mp - m)])
-    p = jax.device_put(Params(**{f: jnp.asarray(v[pidx], dtype=dtype) for f, v in host.items()}), sharded)
-    ex = None if host_ex is None else jax.device_put(jax.tree.map(lambda x: jnp.asarray(x[pidx]), host_ex), sharded)
+    p = Params(**{f: jnp.asarray(v[pidx], dtype=dtype) for f, v in host.items()})
+    ex = None if host_ex is None else jax.tree.map(lambda x: jnp.asarray(x[pidx]), host_ex)
     if integrator == "dopri5":  # one shared-step solve of the traced samples (not sharded: a few samples)
-        p, ex = jax.device_get(p), jax.device_get(ex)
         recs, status, fstep = _run_traces_adaptive(p, ex, setup_d, blowup_d, tol, dt=dt, n_steps=n_steps, model=model,
                                                    law=law, every=every, max_steps=max_steps)
     else:
+        p, ex = jax.device_put(p, sharded), (None if ex is None else jax.device_put(ex, sharded))
         recs, status, fstep = _run_traces(p, ex, setup_d, blowup_d, dt=dt, n_steps=n_steps, model=model, law=law,
                                           compensated=compensated, every=every)
     recs = {k: np.array(v[:m]) for k, v in recs.items()}
