@@ -50,7 +50,7 @@ MIN_FLOPS_PER_SS, EXP_PER_SS = 650.0, 64.0
 # --------------------------------------------------------------------------- worker helpers
 
 
-def _setup_worker(dtype, devices, ynn_off=True, wide_vectors=None):
+def _setup_worker(dtype, devices, ynn_off=True):
     """XLA flags before JAX starts, then x64 if asked. Returns the jax module."""
     sys.path.insert(0, ROOT)
     sys.path.insert(0, HERE)
@@ -58,7 +58,7 @@ def _setup_worker(dtype, devices, ynn_off=True, wide_vectors=None):
     if "XLA_FLAGS" not in os.environ:
         from quavjax import _xla
 
-        _xla.configure(host_devices=devices, ynn_off=ynn_off, wide_vectors=wide_vectors)
+        _xla.configure(host_devices=devices, ynn_off=ynn_off)
     import jax
 
     if dtype == "float64":
@@ -141,7 +141,7 @@ def _blocked_kernel_fn(jax, steps, dt, unroll, n, n_dev, cap=2048):
 
 
 def w_kernel(a):
-    jax = _setup_worker(a["dtype"], a["devices"], a.get("ynn_off", True), a.get("wide_vectors"))
+    jax = _setup_worker(a["dtype"], a["devices"], a.get("ynn_off", True))
     import workload
 
     from quavjax import sim
@@ -611,10 +611,6 @@ def main(argv=None):
         ("kernel", dict(dtype="float32", n=big, steps=steps, devices=1, reps=1, label="1 device")),
         ("kernel", dict(dtype="float32", n=big, steps=steps, devices=2, reps=1, unblocked=True,
                         label="unblocked: one vmap(scan) over the device's whole share")),
-        ("kernel", dict(dtype="float32", n=big, steps=steps, devices=2, reps=1, wide_vectors=False,
-                        label="256-bit vectors (XLA's default width)")),
-        ("kernel", dict(dtype="float64", n=big, steps=steps, devices=2, reps=1, wide_vectors=False,
-                        label="256-bit vectors (XLA's default width)")),
         ("kernel", dict(dtype="float32", n=10000, steps=steps, devices=1, reps=1, ynn_off=False,
                         label="1 device, default XLA flags")),
         ("batch", dict(dtype="float32", n=big, steps=bsteps, devices=2, reps=1)),

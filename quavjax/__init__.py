@@ -4,14 +4,21 @@ backstepping position controller of a quadrotor (AIMS Mathematics 8(7), 2023).
 One run: ``simulate(paper_params())``. Many: ``simulate_batch(sample(spec, n, seed))``.
 Analyses (bound checks, gain conditions, claims, worst case, tuning, sensitivity) live in
 ``quavjax.analysis``; reports in ``quavjax.report``; the Hydra app in ``quavjax.app``.
+
+Importing quavjax applies its CPU settings (quavjax._xla: XLA's ynn fusion off, one CPU device
+per core) if no JAX backend exists yet and the user has not set them; ``QUAVJAX_XLA=0`` opts out.
 """
 
-from . import stats
-from .basis import Basis, grid_basis, make_basis, paper_basis
-from .mc import Results, UncertaintySpec, load_results, sample, simulate_batch, summary
-from .params import Params, paper_params
-from .reference import make_reference
-from .sim import Trajectory, simulate
+from . import _xla
+
+_xla.configure()  # quavjax's CPU settings (ynn fusion off, a device per core) if JAX has not started
+
+from . import stats  # noqa: E402
+from .basis import Basis, grid_basis, make_basis, paper_basis  # noqa: E402
+from .mc import Results, UncertaintySpec, load_results, sample, simulate_batch, summary  # noqa: E402
+from .params import Params, paper_params  # noqa: E402
+from .reference import make_reference  # noqa: E402
+from .sim import Trajectory, simulate  # noqa: E402
 
 __version__ = "0.1.0"
 

@@ -1,37 +1,46 @@
-"""Process-level XLA flags for fast CPU kernels (set before JAX starts its backend).
+"""Process-level XLA settings for fast CPU runs that change no answer.
 
-Measured on this project's 2-core CPU machine (jax 0.10.2, see benchmarks/): XLA's new CPU
-fusion (ynn) makes the closed-loop kernel 2-3x slower, so it is turned off with
-``--xla_cpu_experimental_ynn_fusion_type=``; on a CPU with AVX-512, letting LLVM use 512-bit
-vectors (``--xla_cpu_prefer_vector_width=512``; XLA's default prefers 256) makes it 1.6-1.8x
-faster again (kernel at N = 1e5: 23.2 -> 36.4 M sample-steps/s float32, 6.6 -> 11.7 M float64,
-measured side by side); and the sample axis can be split over several host "devices"
-(``--xla_force_host_platform_device_count``), one per core.
+What quavjax sets, and only before JAX starts its backend (``configure``, called when
+``quavjax`` is imported, and again by the command line with its ``jax.*`` config):
 
-Call ``configure()`` once, early: in a command-line entry point or a benchmark, before the
-first JAX computation. It changes nothing (and says so by returning False) when
-- the user already set XLA_FLAGS (their flags win, untouched), or
-- a JAX backend is already initialised (flags would be ignored silently otherwise).
-Library code (quavjax.sim, quavjax.mc) never calls it: importing quavjax has no side effect.
+- XLA's new CPU fusion ("ynn") off, ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=``:
+  the closed-loop kernel runs 2-3x faster without it (jax 0.10.2, this project's machines);
+- one host CPU device per core (JAX's own option ``jax_num_cpu_devices``), so the sample
+  axis of ``simulate_batch`` is split over the cores.
+
+Both are checked by the differential harness (``benchmarks/differential.py``, run small by
+``tests/test_xla_settings.py`` on every CI run): every model x law x integrator x disturbance x
+dtype gives the same table with and without them (statuses equal, metrics to rounding).
+
+What quavjax never sets: ``--xla_cpu_prefer_vector_width=512``. In jaxlib 0.10.2 it miscompiles
+``jnp.arctan`` (HLO ``atan2(x, broadcast(1))``): the fused kernel calls XLA's CPU intrinsic
+``xla.atan.v16f32`` / ``xla.atan.v8f64`` with the vector in a register, but the intrinsic was
+built for a target without AVX-512 and takes it ``byval`` through a pointer, so it reads
+whatever that register points at: wrong and run-to-run different values for 7 of every 8
+elements once an array has >= 64 of them, float32 and float64 (``benchmarks/xla_atan_repro.py``;
+tests/test_xla_settings.py keeps the reproducer). (4.1) uses arctan, so the ideal_attitude and
+full models gave wrong, non-repeatable tables under that flag.
+
+The user's own settings win: a flag already in ``XLA_FLAGS`` that names the same option, or a
+device count set through ``XLA_FLAGS``, ``JAX_NUM_CPU_DEVICES`` or ``jax.config``, is left as it
+is; ``QUAVJAX_XLA=0`` turns all of this off. Once a backend exists nothing can change: the first
+``simulate_batch`` then says once (a warning) what is lost and how to get it.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import warnings
 
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
-WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"
+WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"  # never set: see the module docstring
 DEVICE_COUNT = "--xla_force_host_platform_device_count"
+MAX_AUTO_DEVICES = 8
 
-
-def has_avx512() -> bool:
-    """True if this CPU reports AVX-512F (Linux /proc/cpuinfo; False where it cannot tell)."""
-    try:
-        with open("/proc/cpuinfo") as fh:
-            return any(line.startswith("flags") and " avx512f" in line for line in fh)
-    except OSError:  # pragma: no cover - not Linux
-        return False
+# what configure() found or did, for the one warning and for reports (process-level, outside jit)
+_state = {"applied": None, "why": "not configured"}
+_warned = False
 
 
 def backend_started() -> bool:
@@ -46,38 +55,97 @@ def backend_started() -> bool:
         return True
 
 
-def flags(host_devices: int | None = None, ynn_off: bool = True, wide_vectors: bool | None = None) -> str:
-    """The XLA_FLAGS string configure() would set. wide_vectors: None = if the CPU has AVX-512."""
-    if host_devices is not None and (not isinstance(host_devices, int) or host_devices < 1):
-        raise ValueError(f"host_devices must be an int >= 1 or None, got {host_devices!r}")
-    out = []
-    if ynn_off:
-        out.append(YNN_OFF)
-    if has_avx512() if wide_vectors is None else wide_vectors:
-        out.append(WIDE_VECTORS)
-    if host_devices is not None and host_devices > 1:
-        out.append(f"{DEVICE_COUNT}={host_devices}")
-    return " ".join(out)
+def cores() -> int:
+    """CPU cores available to this process."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover
+        return os.cpu_count() or 1
 
 
-def configure(host_devices: int | str | None = "auto", ynn_off: bool = True, wide_vectors: bool | None = None) -> bool:
-    """Set XLA_FLAGS for fast CPU runs if still possible; returns True if it set them.
+def _user_device_count() -> bool:
+    """True if the user chose the CPU device count themselves (env or jax.config)."""
+    if DEVICE_COUNT in os.environ.get("XLA_FLAGS", "") or os.environ.get("JAX_NUM_CPU_DEVICES"):
+        return True
+    if "jax" in sys.modules:
+        import jax
 
-    host_devices: "auto" = one host device per CPU core available to this process (at most 8),
-    an int, or None (leave the device count alone).
+        return int(getattr(jax.config, "jax_num_cpu_devices", -1)) not in (-1, _state.get("devices", -1))
+    return False
+
+
+def configure(host_devices: int | str | None = "auto", ynn_off: bool = True) -> bool:
+    """Apply quavjax's CPU settings if JAX has not started; returns True if it changed something.
+
+    host_devices: "auto" = one CPU device per core (at most 8), an int >= 1, or None (leave the
+    device count alone). ynn_off: turn XLA's ynn fusion off (unless XLA_FLAGS already names it).
+    Safe to call more than once before the backend starts (the last call's device count wins).
     """
-    if os.environ.get("XLA_FLAGS"):
+    if host_devices is not None and host_devices != "auto" and (
+            isinstance(host_devices, bool) or not isinstance(host_devices, int) or host_devices < 1):
+        raise ValueError(f"host_devices must be 'auto', an int >= 1 or None, got {host_devices!r}")
+    if os.environ.get("QUAVJAX_XLA", "1").strip().lower() in ("0", "false", "off", "no"):
+        _state.update(applied=False, why="QUAVJAX_XLA=0")
         return False
     if backend_started():
+        if _state["applied"] is None:
+            _state.update(applied=False, why="a JAX backend was already running")
         return False
-    if host_devices == "auto":
-        try:
-            cores = len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):  # pragma: no cover
-            cores = os.cpu_count() or 1
-        host_devices = max(1, min(8, cores))
-    value = flags(host_devices, ynn_off, wide_vectors)
-    if not value:
-        return False
-    os.environ["XLA_FLAGS"] = value
-    return True
+    changed = False
+    flags = os.environ.get("XLA_FLAGS", "")
+    if ynn_off and "ynn_fusion_type" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + YNN_OFF).strip()
+        _state["added_ynn"] = changed = True
+    elif not ynn_off and _state.get("added_ynn"):  # undo only what quavjax added itself
+        os.environ["XLA_FLAGS"] = " ".join(f for f in flags.split() if f != YNN_OFF)
+        _state["added_ynn"] = False
+        changed = True
+    if not _user_device_count():
+        import jax
+
+        n = -1 if host_devices is None else (
+            max(1, min(MAX_AUTO_DEVICES, cores())) if host_devices == "auto" else int(host_devices))
+        if n != _state.get("devices", -1):
+            jax.config.update("jax_num_cpu_devices", n)
+            _state["devices"] = n
+            changed = True
+    _state.update(applied=True, why="set before the backend started")
+    return changed
+
+
+def lost_settings() -> list[str]:
+    """What of quavjax's CPU settings is not in force in this process (empty if all is)."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        return []
+    out = []
+    if "ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
+        out.append("XLA's ynn fusion is on (2-3x slower closed loops)")
+    n, want = jax.local_device_count(), max(1, min(MAX_AUTO_DEVICES, cores()))
+    if n < want and not _user_device_count():
+        out.append(f"{n} CPU device for {want} cores (the batch runs on {n} core)")
+    return out
+
+
+def warn_if_unconfigured() -> None:
+    """Warn once per process when the settings could not be applied (the backend came first)."""
+    global _warned
+    if _warned or _state["applied"] is not False or _state["why"] == "QUAVJAX_XLA=0":
+        return
+    _warned = True
+    lost = lost_settings()
+    if lost:
+        want = max(1, min(MAX_AUTO_DEVICES, cores()))
+        warnings.warn(
+            "quavjax: JAX started before quavjax could set its CPU settings, so " + "; ".join(lost) + ". "
+            "Import quavjax before running any JAX computation, or start Python with "
+            f"XLA_FLAGS='{YNN_OFF}' JAX_NUM_CPU_DEVICES={want}.",
+            RuntimeWarning, stacklevel=3,
+        )
+
+
+def status() -> dict:
+    """The settings in force, for run metadata and reports."""
+    return {"xla_flags": os.environ.get("XLA_FLAGS", ""), "quavjax_configured": _state["applied"],
+            "why": _state["why"]}

@@ -125,34 +125,6 @@ def test_diagonal_fast_path_does_not_change_the_closed_loop():
                 np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-5)
 
 
-def test_xla_configure_in_fresh_process():
-    from quavjax import _xla
-
-    assert _xla.flags(2, wide_vectors=False) == "--xla_cpu_experimental_ynn_fusion_type= --xla_force_host_platform_device_count=2"
-    assert _xla.flags(2, wide_vectors=True) == ("--xla_cpu_experimental_ynn_fusion_type= --xla_cpu_prefer_vector_width=512 "
-                                                "--xla_force_host_platform_device_count=2")
-    assert _xla.flags(1, ynn_off=False, wide_vectors=False) == ""
-    # the default follows the CPU
-    assert ("--xla_cpu_prefer_vector_width=512" in _xla.flags(1)) == _xla.has_avx512()
-    with pytest.raises(ValueError, match="host_devices"):
-        _xla.flags(0)
-    # here JAX has started (or XLA_FLAGS is set): configure must not touch anything
-    before = os.environ.get("XLA_FLAGS")
-    jnp.zeros(1).block_until_ready()
-    assert _xla.configure(host_devices=2) is False
-    assert os.environ.get("XLA_FLAGS") == before
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["JAX_PLATFORMS"] = "cpu"
-    # one fresh process: configure() sets the flags before JAX starts, then refuses once it has
-    code = ("import runpy; x = runpy.run_path(%r); ok = x['configure'](host_devices=2); "
-            "import jax, os; n = jax.device_count(); again = x['configure'](host_devices=3); "
-            "print(ok, n, again, os.environ['XLA_FLAGS'])" % _xla.__file__)
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.split()[:3] == ["True", "2", "False"]
-    assert "--xla_cpu_experimental_ynn_fusion_type=" in out.stdout
-
-
 def test_solve_adaptive_matches_fine_rk4():
     pytest.importorskip("diffrax")
     from quavjax.mc import adaptive

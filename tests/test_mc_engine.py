@@ -21,7 +21,7 @@ from quavjax.params import Params, field_names
 from quavjax.sim import simulate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-KW = dict(t_final=0.5, dt=0.01, chunk_size=16, block_size=8, progress=False)
+KW = dict(t_final=0.5, dt=0.01, chunk_size=16, block_size=8, progress=False, devices=1)
 UNSTABLE = {5: ("K", -40.0), 30: ("K", -60.0)}  # negative damping: diverges
 NONFINITE = 17  # kappa1 = NaN: non-finite at step 0
 
@@ -252,3 +252,24 @@ def test_report_section(traced, tmp_path):
     worst = sec.tables[1]
     assert [row[0] for row in worst.rows[:3]] == [NONFINITE, 30, 5]
     json.dumps(sec.data)
+
+
+@pytest.mark.parametrize("model,integrator", [("ideal_attitude", "rk4"), ("full", "rk4"), ("ideal_attitude", "dopri5")])
+def test_device_count_invariance_on_the_attitude_models(model, integrator):
+    """Every device runs the same single-device program, so 1 and 2 devices give the same bits
+    on the attitude models too (an SPMD-partitioned program fused, and so rounded, differently)."""
+    import jax
+
+    if jax.local_device_count() < 2:
+        pytest.skip("needs 2 local devices (importing quavjax sets one per core)")
+    spec = {"design": "random", "fields": {"kappa1": {"kind": "uniform", "low": 1, "high": 8},
+                                           "kappa2": {"kind": "uniform", "low": 2, "high": 10},
+                                           "K": {"kind": "uniform", "low": -0.5, "high": 1},
+                                           "p0": {"kind": "uniform", "low": -1, "high": 1}}}
+    b = mc.sample(spec, 48, seed=3)
+    kw = dict(t_final=1.0, dt=0.01, model=model, integrator=integrator, block_size=8, progress=False,
+              reference={"kind": "hover", "point": [0.0, 0.0, 1.0]})
+    one = mc.simulate_batch(b, devices=1, chunk_size=48, **kw)
+    two = mc.simulate_batch(b, devices=2, chunk_size=16, **kw)
+    assert two.metadata["n_devices"] == 2
+    _same_table(one, two, one.metric_names + ["status", "fail_step"])

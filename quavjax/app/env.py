@@ -47,28 +47,17 @@ def configure(jax_cfg: dict, precision: str) -> dict:
 
     quiet_logs()
     started = backends_started()
-    flags = os.environ.get("XLA_FLAGS", "")
     n = jax_cfg.get("host_device_count")
     extra = (jax_cfg.get("xla_flags") or "").strip()
     if not started:
-        if jax_cfg.get("fast_cpu_flags", True) and not flags:
-            # the Monte Carlo engine's measured CPU settings (quavjax._xla): XLA's ynn fusion off,
-            # one host device per core unless jax.host_device_count says otherwise
-            try:
-                from quavjax import _xla
+        # quavjax._xla's CPU settings (ynn fusion off; a CPU device per core unless
+        # jax.host_device_count says otherwise); they change no answer (benchmarks/differential.py)
+        from quavjax import _xla
 
-                _xla.configure(host_devices=int(n) if n else "auto", ynn_off=True)
-                flags = os.environ.get("XLA_FLAGS", "")
-            except ImportError:  # pragma: no cover
-                pass
-        if n:
-            parts = [f for f in flags.split() if not f.startswith("--xla_force_host_platform_device_count")]
-            parts.append(f"--xla_force_host_platform_device_count={int(n)}")
-            flags = " ".join(parts)
+        fast = jax_cfg.get("fast_cpu_flags", True)
+        _xla.configure(host_devices=int(n) if n else ("auto" if fast else None), ynn_off=fast)
         if extra:
-            flags = (flags + " " + extra).strip()
-        if flags:
-            os.environ["XLA_FLAGS"] = flags
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + extra).strip()
 
     import jax
 

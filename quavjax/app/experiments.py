@@ -328,11 +328,16 @@ def _run_mc(ctx: Context):
     if m["check_accuracy"]:  # the achieved error, measured after the run against a tight solve
         extra = ({"integrator": "dopri5", "integrator_rtol": adaptive["rtol"]} if adaptive
                  else {"compensated": kw["compensated"]})
-        acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"], **extra, **structural)
-        results.metadata["accuracy"] = {k: acc[k] for k in ("max_pos_error", "worst_index", "t_at_max", "indices")
-                                        if k in acc}
-        log.info("accuracy: max position error %.3g m against DOP853 on %d samples",
-                 acc["max_pos_error"], len(acc.get("indices", ())))
+        acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"], table=results.table,
+                                **extra, **structural)
+        results.metadata["accuracy"] = {k: acc[k] for k in ("max_pos_error", "worst_index", "t_at_max", "indices",
+                                                            "table_check") if k in acc}
+        tc = acc["table_check"]
+        log.info("accuracy: max position error %.3g m against DOP853 on %d samples; the table's own metrics of "
+                 "the %d comparable ones agree with the reference's to %.2g relative (worst: %s)%s",
+                 acc["max_pos_error"], len(acc.get("indices", ())), tc["n_compared"], tc["max_rel"],
+                 tc["worst_metric"], f"; {len(tc['status_disagrees'])} table status(es) contradict a bounded "
+                 f"reference: {tc['status_disagrees']}" if tc["status_disagrees"] else "")
     return results
 
 

@@ -316,9 +316,9 @@ def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, b
 
     sol = solve_ivp(fun, (0.0, t_final), np.asarray(y0).reshape(-1), method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
     if sol.status != 0 or sol.y.shape[1] != len(t_eval):
-        return np.full((k, len(t_eval), 3), np.nan)
+        return np.full((k, len(t_eval), dim), np.nan)
     ys = sol.y.T.reshape(len(t_eval), k, dim)
-    return np.transpose(ys[:, :, :3], (1, 0, 2))  # State leaves flatten p first
+    return np.transpose(ys, (1, 0, 2))  # (k, T, dim) flat states; State leaves flatten p first
 
 
 def _diffrax_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol, disturbance=None):
@@ -339,9 +339,98 @@ def _diffrax_reference(sub64: Params, t_eval, *, t_final, model, law, reference,
             stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
             saveat=diffrax.SaveAt(ts=jnp.asarray(t_eval)), max_steps=1_000_000, throw=False,
         )
-        return sol.ys[:, :3]
+        return sol.ys
 
-    return np.asarray(jax.jit(jax.vmap(one))(sub64))
+    return np.asarray(jax.jit(jax.vmap(one))(sub64))  # (k, T, dim) flat states, p first
+
+
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "model", "law", "metrics", "unravel"))
+def _metrics_of_states(sub, ys, setup, *, dt, n_steps, model, law, metrics, unravel):
+    """The Metrics of each sample fed with the given states (k, T, dim) on the grid k dt."""
+    from .metrics import Ctx
+
+    def one(p, ys1):
+        ctx = Ctx(p, None, dt, n_steps)
+        dtype = ys1.dtype
+
+        def at(k):
+            y = unravel(ys1[k])
+            return sim.signals_and_rate(k.astype(dtype) * dt, y, p, setup, model=model, law=law)[0], y
+
+        sig0, y0 = at(jnp.zeros((), jnp.int32))
+        mc0 = tuple(m.init(sig0, y0, ctx) for m in metrics)
+
+        def body(mc, k):
+            sig, y = at(k)
+            return tuple(m.update(c, k, k.astype(dtype) * dt, sig, y, ctx) for m, c in zip(metrics, mc)), None
+
+        mc, _ = jax.lax.scan(body, mc0, jnp.arange(n_steps + 1, dtype=jnp.int32))
+        out = {}
+        for m, c in zip(metrics, mc):
+            out.update(m.finalize(c, ctx))
+        return out
+
+    return jax.vmap(one)(sub, ys)
+
+
+class _Unravel:
+    """Hashable flat-vector -> State map (static for jit)."""
+
+    def __init__(self, fn, key):
+        self.fn, self.key = fn, key
+
+    def __call__(self, v):
+        return self.fn(v)
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Unravel) and other.key == self.key
+
+
+def _table_check(table, idx, sub64, ref_states, *, dt, n_steps, metrics, blowup, t_final, model, law, reference, basis,
+                 disturbance):
+    """Table rows idx against the metrics of the tight solution (float64) on the same grid."""
+    from jax.flatten_util import ravel_pytree
+
+    from .metrics import resolve
+
+    metric_objs = resolve(metrics)
+    setup = sim.make_setup(reference, basis, disturbance=disturbance)
+    p0 = jax.tree.map(lambda a: a[0], sub64)
+    y0 = sim.initial_state(p0, setup.basis, law, model=model, setup=setup)
+    _, unravel = ravel_pytree(y0)
+    key = (model, law, str(jax.tree.structure(y0)), tuple(np.shape(x) for x in jax.tree.leaves(y0)))
+    with np.errstate(invalid="ignore"):
+        finite = np.all(np.isfinite(ref_states), axis=(1, 2)) & (np.max(np.abs(ref_states), axis=(1, 2)) <= blowup)
+    safe = np.where(np.isfinite(ref_states), ref_states, 0.0)
+    vals = _metrics_of_states(sub64, jnp.asarray(safe), setup, dt=dt, n_steps=n_steps, model=model, law=law,
+                              metrics=metric_objs, unravel=_Unravel(unravel, key))
+    vals = {k: np.asarray(v, np.float64) for k, v in vals.items()}
+    status = np.asarray(table["status"])[idx]
+    ok = (status == 0) & finite
+    per_metric = {}
+    for k, v in vals.items():
+        if k not in table:
+            continue
+        t = np.asarray(table[k], np.float64)[idx]
+        both_inf = np.isinf(t) & np.isinf(v) & (np.sign(t) == np.sign(v))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rel = np.where(both_inf, 0.0, np.abs(t - v) / np.maximum(np.abs(v), 1e-12))
+        rel = np.where(ok, rel, np.nan)
+        if np.any(ok):
+            j = int(np.nanargmax(np.where(np.isnan(rel), -1.0, rel)))
+            per_metric[k] = {"max_rel": float(rel[j]), "index": int(idx[j]), "table": float(t[j]), "reference": float(v[j])}
+    worst = max(per_metric.items(), key=lambda kv: kv[1]["max_rel"]) if per_metric else (None, {"max_rel": float("nan")})
+    return {
+        "n_compared": int(np.sum(ok)),
+        "status_disagrees": [int(i) for i, s, f in zip(idx, status, finite) if s != 0 and f],
+        "reference_not_finite": [int(i) for i, f in zip(idx, finite) if not f],
+        "max_rel": worst[1]["max_rel"],
+        "worst_metric": worst[0],
+        "per_metric": per_metric,
+    }
 
 
 def check_accuracy(
@@ -365,6 +454,9 @@ def check_accuracy(
     integrator_atol=None,
     max_steps: int = 100_000,
     disturbance="auto",
+    table=None,
+    metrics="default",
+    blowup: float = 1e6,
 ) -> dict:
     """Max position error [m] of the run's integrator along the run, on a subsample, against a
     tight solve.
@@ -377,6 +469,13 @@ def check_accuracy(
     "auto" (the batch's gusts and delay; noise off, see the module notes) or None. Returns a
     JSON-able dict: max_pos_error, worst_index (batch index), t_at_max, per-sample maxima,
     indices, settings.
+
+    table: the run's own table (``Results.table`` of simulate_batch on this batch): the metrics
+    of the checked samples are then recomputed from the tight solution on the same grid and
+    compared with the table's values, so the check vouches for the numbers the user gets
+    (``table_check``: per metric the largest relative difference, and the samples whose status
+    in the table disagrees with a reference that stayed finite and below blowup). ``metrics``:
+    the run's metric set, ``blowup`` its divergence threshold (as simulate_batch's arguments).
     """
     _check_common(None, t_final, model, law)
     n_steps = sim.steps_for(t_final, dt)
@@ -402,7 +501,12 @@ def check_accuracy(
     with jax.enable_x64(True):
         sub64 = _take(host, idx, jnp.float64)
         ref_fn = _scipy_reference if solver == "scipy" else _diffrax_reference
-        ref = ref_fn(sub64, t_eval, rtol=rtol, atol=atol, **kw)
+        ref_states = ref_fn(sub64, t_eval, rtol=rtol, atol=atol, **kw)
+        table_check = None
+        if table is not None:
+            table_check = _table_check(table, idx, sub64, ref_states, dt=float(dt), n_steps=n_steps, metrics=metrics,
+                                       blowup=blowup, **kw)
+    ref = ref_states[:, :, :3]
     err = np.linalg.norm(rk4 - ref, axis=-1)  # (k, T) Euclidean position error
     per = np.nanmax(np.where(np.isfinite(err), err, np.inf), axis=1)
     w = int(np.argmax(per))
@@ -424,5 +528,6 @@ def check_accuracy(
         "grid": "every RK4 step" if integrator == "rk4" else f"the metric grid dt = {float(dt):g} s (dense output)",
         "disturbance": repr(dist) + (" (sensor noise off for the check)" if noise_off else ""),
         "subsample": "stiffest (max kappa1*kappa2), least damped (min kappa2), random (seed %d)" % seed,
+        "table_check": table_check,
         "seconds": round(time.perf_counter() - t0, 3),
     }

@@ -3,9 +3,13 @@
 Layout of one call:
   host Params batch (N) -> fixed-size chunks (C, a multiple of the device count; the last one
   padded by repeating its last row, so one compiled kernel serves every chunk) -> each chunk
-  ``device_put`` with a NamedSharding over a 1-D Mesh of the local devices (sample axis
-  split) -> jit(vmap(scan)) -> per-sample metrics, status -> host table.
+  split into one contiguous share per local device, each share ``device_put`` on its device
+  and run by the same single-device program (_run_local: a loop over blocks of block_size
+  samples, each block jit(vmap(scan))) -> per-sample metrics, status -> host table.
   Chunk i + 1 is dispatched before chunk i is fetched, so host work overlaps device work.
+  Results are bitwise independent of chunk_size and of the device count (for one block_size,
+  dtype, XLA version and machine): every block runs the same compiled code. Traces of chosen
+  and worst samples are re-run by that same program on their own block (bits checked).
 
 Per sample, the scan carry holds (k, y, Kahan term, metric carries, status, fail step). In step
 k the RK4 first stage evaluates ``sim.signals_and_rate(t_k, y_k)``; the same Signals feed the
@@ -27,13 +31,14 @@ import json
 import math
 import os
 import time
+import warnings
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from .. import _xla
 from .. import basis as rbf
 from .. import controller, plant, sim
 from ..integrate import kahan_add, rk4_increment
@@ -136,7 +141,11 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
     return init, body, final, ctx
 
 
-def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compensated, unroll):
+def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compensated, unroll, every=None,
+                record=None):
+    """One sample's metrics, status and fail step; with ``every``, also record(sig, y) of the
+    states 0, every, 2 every, ..., n_steps (the same steps: an outer scan of inner scans whose
+    body is the table pass's scan body)."""
     init, body, final, ctx = _make_body(
         p, ex, setup, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
         blowup=blowup, compensated=compensated,
@@ -145,9 +154,23 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
     def step(carry, _):
         return body(carry, _)[0], None
 
-    carry, _ = jax.lax.scan(step, init(), None, length=n_steps, unroll=unroll)
-    carry, _ = final(carry)
-    _, _, _, mc, status, fstep = carry
+    recs = None
+    if every is None:
+        carry, _ = jax.lax.scan(step, init(), None, length=n_steps, unroll=unroll)
+    else:
+        dtype = jnp.result_type(p.kappa1)
+
+        def outer(carry, _):
+            # the record is computed beside the inner loop from the carried state, so the inner
+            # loop's body is the table pass's body, op for op (same rounding, same bits)
+            k, y = carry[0], carry[1]
+            sig = sim.signals_and_rate(k.astype(dtype) * dt, y, p, setup, model=model, law=law)[0]
+            carry, _ = jax.lax.scan(step, carry, None, length=every, unroll=unroll)
+            return carry, record(sig, y)
+
+        carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
+    carry, sig = final(carry)
+    _, y, _, mc, status, fstep = carry
     out = {}
     for m, c in zip(metrics, mc):
         for key, val in m.finalize(c, ctx).items():
@@ -156,11 +179,14 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
             out[key] = jnp.asarray(val)
     out["status"] = status
     out["fail_step"] = fstep
-    return out
+    if every is None:
+        return out
+    recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, record(sig, y))
+    return out, recs
 
 
-_STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", "block", "mesh", "integrator",
-           "max_steps")
+_STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", "block", "integrator", "max_steps",
+           "every")
 
 
 def _blocked(block_fn, block):
@@ -180,29 +206,35 @@ def _blocked(block_fn, block):
     return local
 
 
-def _block_fn(*, dt, n_steps, model, law, metrics, compensated, unroll, integrator, max_steps):
-    """(params, extras, setup, blowup, (rtol, atol)) of one block -> per-sample output dict."""
+def _block_fn(*, dt, n_steps, model, law, metrics, compensated, unroll, integrator, max_steps, every=None,
+              record=None):
+    """(params, extras, setup, blowup, (rtol, atol)) of one block -> per-sample output dict
+    (and, with ``every``, the records of every sample of the block: traces)."""
     if integrator == "dopri5":
         def adaptive(p, ex, setup, blowup, tol):
             return shared_step.block_solve(p, ex, setup, blowup, tol[0], tol[1], dt=dt, n_steps=n_steps, model=model,
-                                           law=law, metrics=metrics, max_steps=max_steps)
+                                           law=law, metrics=metrics, max_steps=max_steps, every=every, record=record)
 
         return adaptive
     fn = functools.partial(
         _one_sample, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
-        compensated=compensated, unroll=unroll,
+        compensated=compensated, unroll=unroll, every=every, record=record,
     )
     return lambda p, ex, setup, blowup, tol: jax.vmap(fn, in_axes=(0, 0, None, None))(p, ex, setup, blowup)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
-def _run_chunk(params, extras, setup, blowup, tol, *, dt, n_steps, model, law, metrics, compensated, unroll, block,
-               mesh, integrator, max_steps):
+def _run_local(params, extras, setup, blowup, tol, *, dt, n_steps, model, law, metrics, compensated, unroll, block,
+               integrator, max_steps, every=None):
+    """One device's share of a chunk, as a loop over blocks (_blocked). Every device runs this
+    same single-device program, dispatched to each device in turn (not one SPMD-partitioned
+    program: XLA CPU contracts a*b+c into FMAs within a fusion, so a differently fused program
+    rounds differently, and partitioning changed the fusion of the attitude models). With
+    ``every``, the blocks' traces are recorded too (the trace re-run of simulate_batch)."""
+    record = None if every is None else (lambda sig, y: _trace_record(sig, y, law))
     fn = _block_fn(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics, compensated=compensated,
-                   unroll=unroll, integrator=integrator, max_steps=max_steps)
-    s, r = PartitionSpec("sample"), PartitionSpec()
-    local = jax.shard_map(_blocked(fn, block), mesh=mesh, in_specs=(s, s, r, r, r), out_specs=s, check_vma=False)
-    return local(params, extras, setup, blowup, tol)
+                   unroll=unroll, integrator=integrator, max_steps=max_steps, every=every, record=record)
+    return _blocked(fn, block)(params, extras, setup, blowup, tol)
 
 
 def _tilt(a):
@@ -223,42 +255,6 @@ def _trace_record(sig, y, law):
         "nn_term": sig.nn_term,
         "L2": sig.L2,
     }
-
-
-@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "model", "law", "compensated", "every"))
-def _run_traces(params, extras, setup, blowup, *, dt, n_steps, model, law, compensated, every):
-    def one(p, ex):
-        init, body, final, _ = _make_body(
-            p, ex, setup, dt=dt, n_steps=n_steps, model=model, law=law, metrics=(),
-            blowup=blowup, compensated=compensated,
-        )
-
-        def inner(carry, _):
-            return body(carry, _)[0], None
-
-        def outer(carry, _):
-            y = carry[1]
-            dtype = jnp.result_type(p.kappa1)
-            sig, _ = sim.signals_and_rate(carry[0].astype(dtype) * dt, y, p, setup, model=model, law=law)
-            rec = _trace_record(sig, y, law)
-            carry, _ = jax.lax.scan(inner, carry, None, length=every)
-            return carry, rec
-
-        carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
-        carry, sig = final(carry)
-        last = _trace_record(sig, carry[1], law)
-        recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
-        return recs, carry[4], carry[5]
-
-    return jax.vmap(one)(params, extras)
-
-
-@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "model", "law", "every", "max_steps"))
-def _run_traces_adaptive(params, extras, setup, blowup, tol, *, dt, n_steps, model, law, every, max_steps):
-    out, recs = shared_step.block_solve(params, extras, setup, blowup, tol[0], tol[1], dt=dt, n_steps=n_steps,
-                                        model=model, law=law, metrics=(), max_steps=max_steps, every=every,
-                                        record=lambda sig, y: _trace_record(sig, y, law))
-    return recs, out["status"], out["fail_step"]
 
 
 # --- host side -------------------------------------------------------------------------------
@@ -435,6 +431,7 @@ def simulate_batch(
     on_chunk: optional callback(chunk_index, n_chunks) after each finished chunk.
     """
     t_start = time.perf_counter()
+    _xla.warn_if_unconfigured()
     sim.check_choice("model", model, _MODELS)
     sim.check_choice("law", law, controller.LAWS)
     n_steps = sim.steps_for(t_final, dt)
@@ -484,15 +481,12 @@ def simulate_batch(
     if integrator == "dopri5" and setup.disturbance is not None and setup.disturbance.noise:
         raise ValueError("integrator='dopri5' does not support sensor noise (a piecewise-constant random input); "
                          "use integrator='rk4', or switch the noise fields off")
-    mesh = Mesh(np.asarray(devs), ("sample",))
-    sharded = NamedSharding(mesh, PartitionSpec("sample"))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    setup_d = jax.device_put(setup, replicated)
-    blowup_d = jax.device_put(jnp.asarray(blowup, dtype), replicated)
-    tol_d = jax.device_put(jnp.asarray([rtol, atol], dtype), replicated)
+    # per device: the replicated inputs, and its share of every chunk (contiguous rows)
+    dev_args = [jax.device_put((setup, jnp.asarray(blowup, dtype), jnp.asarray([rtol, atol], dtype)), d) for d in devs]
+    share = chunk // n_dev
     static = dict(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metric_objs,
                   compensated=bool(compensated), unroll=unroll, integrator=integrator, max_steps=max_steps)
-    chunk_static = dict(static, block=block, mesh=mesh)
+    local_static = dict(static, block=block)
 
     config = {
         "n": n, "t_final": float(t_final), "dt": dt, "n_steps": n_steps, "model": model, "law": law,
@@ -506,18 +500,19 @@ def simulate_batch(
     if integrator == "dopri5":
         config.update({"rtol": float(rtol), "atol": float(atol), "max_steps": max_steps, "metric_dt": dt})
 
-    def chunk_inputs(i):
-        lo, hi = i * chunk, min((i + 1) * chunk, n)
-        idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad by repeating the last row
-        p = Params(**{f: jnp.asarray(v[idx], dtype=dtype) for f, v in host.items()})
-        ex = None if host_ex is None else jax.tree.map(lambda x: jnp.asarray(x[idx]), host_ex)
-        return jax.device_put(p, sharded), (None if ex is None else jax.device_put(ex, sharded)), lo, hi
+    def rows_inputs(idx, device):
+        p = Params(**{f: np.asarray(v[idx], dtype=dtype) for f, v in host.items()})
+        ex = None if host_ex is None else jax.tree.map(lambda x: np.asarray(x[idx]), host_ex)
+        return jax.device_put((p, ex), device)
 
     def launch(i):
-        p, ex, lo, hi = chunk_inputs(i)
-        return _run_chunk(p, ex, setup_d, blowup_d, tol_d, **chunk_static), lo, hi
+        lo, hi = i * chunk, min((i + 1) * chunk, n)
+        idx = np.minimum(np.arange(lo, lo + chunk), hi - 1)  # pad by repeating the last row
+        outs = [_run_local(*rows_inputs(idx[d * share:(d + 1) * share], dev), *dev_args[d], **local_static)
+                for d, dev in enumerate(devs)]  # dispatched asynchronously: the devices run together
+        return outs, lo, hi
 
-    names = _output_names(host, host_ex, setup_d, blowup_d, dtype, static)
+    names = _output_names(host, host_ex, dev_args[0][0], dev_args[0][1], dtype, static)
     if integrator == "dopri5":
         names += ["n_accepted", "n_rejected"]
 
@@ -561,7 +556,7 @@ def simulate_batch(
         if j == 0:
             jax.block_until_ready(out)
         pending = launch(todo[j + 1]) if j + 1 < len(todo) else None
-        cols = {k: np.asarray(out[k])[: hi - lo] for k in names}
+        cols = {k: np.concatenate([np.asarray(o[k]) for o in out])[: hi - lo] for k in names}
         now = time.perf_counter()
         if t_first is None:
             t_first = now - t_start
@@ -593,9 +588,8 @@ def simulate_batch(
     worst_idx = _worst_indices(table, worst_by, worst_traces) if worst_traces else np.zeros(0, np.int64)
     all_idx = np.concatenate([trace_idx, worst_idx]).astype(np.int64)
     if len(all_idx):
-        traces = _collect_traces(all_idx, len(trace_idx), host, host_ex, setup_d, blowup_d, dtype, sharded, n_dev,
-                                 dt=dt, n_steps=n_steps, model=model, law=law, compensated=bool(compensated),
-                                 every=every, integrator=integrator, tol=tol_d, max_steps=max_steps)
+        traces = _collect_traces(all_idx, len(trace_idx), lambda rows: rows_inputs(rows, devs[0]), chunk, block, n,
+                                 table, static=local_static, every=every, dev_args=dev_args[0])
 
     steady = (computed_samples * n_steps / (t_end - t_after_first)) if computed_samples and t_end > t_after_first else None
     metadata = {
@@ -614,6 +608,7 @@ def simulate_batch(
             "steady_sample_steps_per_s": steady,
         },
         "versions": _versions(),
+        "xla": _xla.status(),
         "git": _git(),
         "meta": _json_safe(meta or {}),
     }
@@ -676,30 +671,46 @@ def _worst_indices(table, by, k) -> np.ndarray:
     return order[: min(k, n)].astype(np.int64)
 
 
-def _collect_traces(idx, n_chosen, host, host_ex, setup_d, blowup_d, dtype, sharded, n_dev, *, dt, n_steps, model,
-                    law, compensated, every, integrator="rk4", tol=None, max_steps=None):
+def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, static, every, dev_args):
+    """Traces of the samples idx, re-run by the table pass's own block function on the table
+    pass's block layout (the block of ``block`` rows holding each sample, padded as its chunk
+    was), so statuses, fail steps and metrics agree with the table bit for bit; checked here."""
     m = len(idx)
-    mp = -(-m // n_dev) * n_dev
-    pidx = np.concatenate([idx, np.repeat(idx[-1:], mp - m)])
-    p = Params(**{f: jnp.asarray(v[pidx], dtype=dtype) for f, v in host.items()})
-    ex = None if host_ex is None else jax.tree.map(lambda x: jnp.asarray(x[pidx]), host_ex)
-    if integrator == "dopri5":  # one shared-step solve of the traced samples (not sharded: a few samples)
-        recs, status, fstep = _run_traces_adaptive(p, ex, setup_d, blowup_d, tol, dt=dt, n_steps=n_steps, model=model,
-                                                   law=law, every=every, max_steps=max_steps)
-    else:
-        p, ex = jax.device_put(p, sharded), (None if ex is None else jax.device_put(ex, sharded))
-        recs, status, fstep = _run_traces(p, ex, setup_d, blowup_d, dt=dt, n_steps=n_steps, model=model, law=law,
-                                          compensated=compensated, every=every)
-    recs = {k: np.array(v[:m]) for k, v in recs.items()}
-    status, fstep = np.asarray(status[:m]), np.asarray(fstep[:m])
-    ks = np.arange(n_steps // every + 1) * every
+    n_rec = static["n_steps"] // every + 1
+    recs, status, fstep = None, np.zeros(m, np.int8), np.zeros(m, np.int32)
+    mismatch = []
+    by_block: dict[tuple[int, int], list[int]] = {}
+    for j, s in enumerate(idx):
+        by_block.setdefault((int(s) // chunk, (int(s) % chunk) // block), []).append(j)
+    for (i, b), js in sorted(by_block.items()):
+        lo, hi = i * chunk, min((i + 1) * chunk, n)
+        rows = np.minimum(np.arange(lo + b * block, lo + (b + 1) * block), hi - 1)
+        out, rec = _run_local(*rows_inputs(rows), *dev_args, every=every, **static)
+        out = jax.tree.map(np.asarray, out)
+        rec = jax.tree.map(np.asarray, rec)
+        if recs is None:
+            recs = {k: np.empty((m, n_rec) + v.shape[2:], v.dtype) for k, v in rec.items()}
+        for j in js:
+            r = int(idx[j]) - lo - b * block
+            for k in recs:
+                recs[k][j] = rec[k][r]
+            status[j], fstep[j] = out["status"][r], out["fail_step"][r]
+            for k, v in out.items():
+                if k in table and not np.array_equal(np.asarray(table[k][idx[j]]), v[r], equal_nan=True):
+                    mismatch.append((int(idx[j]), k))
+    if mismatch:
+        warnings.warn(f"simulate_batch: the trace re-run of {len({s for s, _ in mismatch})} sample(s) did not "
+                      f"reproduce the table bit for bit (first: sample {mismatch[0][0]}, {mismatch[0][1]}); this "
+                      "process's XLA settings give non-repeatable results", RuntimeWarning, stacklevel=3)
+    ks = np.arange(n_rec) * every
     after = (status[:, None] != 0) & (ks[None, :] >= fstep[:, None])  # frozen after a failure: NaN
     for k, v in recs.items():
         mask = after.reshape(after.shape + (1,) * (v.ndim - 2))
         recs[k] = np.where(mask, np.nan, v).astype(v.dtype)
-    out = {"t": (ks * dt).astype(np.float64), "sample_index": idx,
+    out = {"t": (ks * static["dt"]).astype(np.float64), "sample_index": idx,
            "selected_by": np.array(["chosen"] * n_chosen + ["worst"] * (m - n_chosen)),
-           "status": status.astype(np.int8), "fail_step": fstep.astype(np.int32)}
+           "status": status, "fail_step": fstep, "reproduces_table": np.array(
+               [not any(s == int(x) for s, _ in mismatch) for x in idx])}
     out.update(recs)
     return out
 

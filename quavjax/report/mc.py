@@ -272,6 +272,15 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
                  f"(rtol = atol = 1e-12) over {len(acc['indices'])} samples (the stiffest, the least damped and "
                  f"random ones), at every step, is {_fmt(acc['max_pos_error'])} m (sample {acc['worst_index']}, "
                  f"t = {_fmt(acc['t_at_max'])} s).")
+        tc = acc.get("table_check")
+        if tc and tc.get("n_compared"):
+            text += (f" The table's own values for the {tc['n_compared']} checked samples that stayed bounded were "
+                     f"recomputed from the DOP853 solution on the same grid: every metric agrees to "
+                     f"{_fmt(tc['max_rel'])} relative (largest: {tc['worst_metric']}).")
+        if tc and tc.get("status_disagrees"):
+            text += (f" {len(tc['status_disagrees'])} checked sample(s) the table calls failed stayed bounded in the "
+                     f"reference solve (samples {tc['status_disagrees'][:10]}): treat those statuses as suspect.")
+            verdicts.append(f"ACCURACY: {len(tc['status_disagrees'])} table status(es) contradicted by the reference solve")
     data = {"accuracy": acc, "counts": counts, "success": s.get("success"), "rates": {"success": r_succ, "diverged": r_div,
                                                                       "non_finite": r_nf},
             "tol": tol, "settle_time": settle, "drawn": drawn,

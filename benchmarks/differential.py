@@ -1,0 +1,380 @@
+"""Differential harness: no XLA setting quavjax may choose changes an answer.
+
+    python benchmarks/differential.py                 # the full matrix, N = 2048 (about 30 min)
+    python benchmarks/differential.py --ci            # the covering subset, N = 64 (what CI runs)
+    python benchmarks/differential.py --n 256 --json out.json
+
+For every configuration the product offers (model x law x integrator x disturbance x dtype) it
+runs the same seeded batch once per XLA setting, each setting in a fresh process (XLA reads its
+flags when the backend starts), and checks:
+
+1. across settings: the same status and fail step for every sample, and every metric equal to
+   within RTOL[dtype] relative (abs floor ATOL) on the samples that are ok in both;
+2. repeat: two identical simulate_batch calls in one process give identical bits;
+3. trace vs table: every traced sample (some chosen, the worst ones) has the table's status and
+   fail step, and the metrics recomputed from its every-step trace equal the table's (to RTOL).
+
+Settings: "none" (XLA's defaults, one CPU device: QUAVJAX_XLA=0, XLA_FLAGS empty) and "quavjax"
+(what importing quavjax and the command line both choose: quavjax._xla; the test suite checks
+that the two choose the same). Any XLA setting can be added with --setting NAME=FLAGS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+MODELS = ("intermediary", "ideal_attitude", "full")
+LAWS = ("scalar", "matrix")
+INTEGRATORS = ("rk4", "rk4_compensated", "dopri5")
+DISTURBANCES = ("none", "gusts", "noise", "delay")
+DTYPES = ("float32", "float64")
+# Cross-setting tolerance on the metrics of samples ok in both. Fixed-step RK4: float rounding
+# (a max or sum over hundreds of steps). dopri5: its accept/reject decisions are a discontinuous
+# function of rounding, so a different rounding can take another step sequence: then the
+# answers agree to the solver's tolerance, not to rounding (1e3 x rtol).
+RTOL = {"float32": 1e-4, "float64": 1e-9}
+RTOL_DOPRI5 = {"float32": 1e-2, "float64": 1e-5}
+SOLVER_RTOL = {"float32": 1e-5, "float64": 1e-8}
+ATOL = {"float32": 1e-5, "float64": 1e-11}
+# fail step of a diverging sample: the step at which |state| first passes blowup moves with
+# rounding once the growth is fast; allowed to move by this fraction of the horizon
+FAIL_STEP_FRAC = 0.02
+REFERENCE = {"full": {"kind": "hover", "point": [0.0, 0.0, 1.0]}}  # the others: the paper's helix
+
+SETTINGS = {"none": {"QUAVJAX_XLA": "0", "XLA_FLAGS": ""}, "quavjax": {}}
+
+
+def full_matrix():
+    out = []
+    for m, law, integ, dist, dt in itertools.product(MODELS, LAWS, INTEGRATORS, DISTURBANCES, DTYPES):
+        if integ == "dopri5" and dist == "noise":
+            continue  # refused by simulate_batch (a piecewise-constant random input)
+        out.append(dict(model=m, law=law, integrator=integ, disturbance=dist, dtype=dt))
+    return out
+
+
+def covering_matrix():
+    """Every pair of factor values appears in some row (a strength-2 covering array), greedy."""
+    rows = full_matrix()
+    factors = ("model", "law", "integrator", "disturbance", "dtype")
+    need = set()
+    for r in rows:
+        for a, b in itertools.combinations(factors, 2):
+            need.add((a, r[a], b, r[b]))
+    chosen = []
+    while need:
+        best = max(rows, key=lambda r: sum((a, r[a], b, r[b]) in need for a, b in itertools.combinations(factors, 2)))
+        chosen.append(best)
+        for a, b in itertools.combinations(factors, 2):
+            need.discard((a, best[a], b, best[b]))
+    return chosen
+
+
+def name_of(c):
+    return "-".join(c[k] for k in ("model", "law", "integrator", "disturbance", "dtype"))
+
+
+# --------------------------------------------------------------------------- worker (one process)
+
+
+def batch_for(c, n, seed=0):
+    """The seeded batch: gains from nearly unstable to stiff, damping of both signs, scattered
+    initial conditions, so that every status occurs (ok, diverged, sometimes non-finite)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import quavjax as q
+
+    if c["model"] == "full":  # its attitude loop holds only moderate gains near hover (issue 13)
+        ranges = dict(kappa1=(0.6, 5.0), kappa2=(1.1, 8.0), K=(-0.5, 1.0), p0=(-0.3, 0.3), v0=(-0.3, 0.3))
+    else:
+        ranges = dict(kappa1=(0.05, 25.0), kappa2=(1.1, 15.0), K=(-4.0, 1.0), p0=(-1.0, 1.0), v0=(-1.0, 1.0))
+    spec = q.UncertaintySpec.from_dict({"design": "random", "fields": {
+        k: {"kind": "uniform", "low": lo, "high": hi} for k, (lo, hi) in ranges.items()}})
+    b = q.sample(spec, n, seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    if c["disturbance"] == "gusts":
+        b = b.replace(gust_std=jnp.asarray(rng.uniform(0.0, 2.0, (n, 3))), gust_omega=jnp.full(n, 1.0))
+    elif c["disturbance"] == "noise":
+        b = b.replace(noise_p=jnp.full((n, 3), 0.01), noise_v=jnp.full((n, 3), 0.02), noise_period=jnp.full(n, 0.02),
+                      dist_seed=jnp.asarray(np.arange(n) % 7, float))
+    elif c["disturbance"] == "delay":
+        b = b.replace(delay=jnp.asarray(rng.uniform(0.02, 0.1, n)))
+    return b
+
+
+def run_config(c, n, t_final, dt, n_traced):
+    import jax
+    import numpy as np
+
+    import quavjax as q
+
+    kw = dict(t_final=t_final, dt=dt, model=c["model"], law=c["law"], progress=False,
+              integrator="dopri5" if c["integrator"] == "dopri5" else "rk4",
+              compensated=c["integrator"] == "rk4_compensated",
+              save_traces=n_traced, worst_traces=n_traced, trace_every=1)
+    if c["integrator"] == "dopri5":
+        kw.update(rtol=SOLVER_RTOL[c["dtype"]], max_steps=20_000)
+    kw["reference"] = REFERENCE.get(c["model"])
+    with jax.enable_x64(c["dtype"] == "float64"):
+        b = batch_for(c, n)
+        t0 = time.perf_counter()
+        r1 = q.simulate_batch(b, **kw)
+        wall = time.perf_counter() - t0
+        r2 = q.simulate_batch(b, **kw)
+    table = {k: np.asarray(v) for k, v in r1.table.items()}
+    repeat = sorted(k for k in table if not np.array_equal(table[k], np.asarray(r2.table[k]), equal_nan=True))
+    return table, dict(r1.traces), repeat, wall, len(jax.devices())
+
+
+def worker(configs, n, t_final, dt, n_traced, out_dir):
+    import numpy as np
+
+    import quavjax  # noqa: F401  (applies quavjax's settings unless QUAVJAX_XLA=0)
+    from quavjax import _xla
+
+    info = {"xla": _xla.status(), "configs": {}}
+    for c in configs:
+        table, traces, repeat, wall, ndev = run_config(c, n, t_final, dt, n_traced)
+        nm = name_of(c)
+        np.savez(os.path.join(out_dir, nm + ".table.npz"), **table)
+        np.savez(os.path.join(out_dir, nm + ".traces.npz"), **traces)
+        info["configs"][nm] = {"repeat_differs": repeat, "wall_s": wall, "devices": ndev}
+        print(f"  {nm}: {wall:.1f} s, statuses {np.bincount(table['status'], minlength=4).tolist()}", flush=True)
+    with open(os.path.join(out_dir, "info.json"), "w") as fh:
+        json.dump(info, fh)
+
+
+# --------------------------------------------------------------------------- comparison
+
+
+METRIC_SKIP = ("sample_index", "status", "fail_step", "fail_time", "n_accepted", "n_rejected")
+
+
+def _close(a, b, rtol, atol):
+    import numpy as np
+
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    both_nan = np.isnan(a) & np.isnan(b)
+    same_inf = np.isinf(a) & np.isinf(b) & (np.sign(a) == np.sign(b))
+    with np.errstate(invalid="ignore"):
+        ok = np.abs(np.where(np.isfinite(a) & np.isfinite(b), a - b, np.inf)) <= rtol * np.maximum(np.abs(a), np.abs(b)) + atol
+    return ok | both_nan | same_inf
+
+
+def compare_tables(ta, tb, dtype, params, integrator, n_steps):
+    """Differences of table b against table a: statuses, fail steps, metrics on jointly-ok rows."""
+    import numpy as np
+
+    out = {}
+    rtol = (RTOL_DOPRI5 if integrator == "dopri5" else RTOL)[dtype]
+    s_diff = ta["status"] != tb["status"]
+    shift = np.abs(ta["fail_step"].astype(np.int64) - tb["fail_step"])
+    out["status_differs"] = int(s_diff.sum())
+    out["fail_step_differs"] = int((shift > 0).sum())
+    out["fail_step_max_shift"] = int(shift.max(initial=0))
+    out["fail_step_beyond"] = int((shift > FAIL_STEP_FRAC * n_steps).sum())
+    ok = (ta["status"] == 0) & (tb["status"] == 0)
+    worst = {}
+    for k in ta:
+        if k in METRIC_SKIP or k in params or ta[k].dtype.kind not in "fi":
+            continue
+        bad = ~_close(ta[k], tb[k], rtol, ATOL[dtype]) & ok
+        if bad.any():
+            a, b = ta[k][bad].astype(float), tb[k][bad].astype(float)
+            worst[k] = {"n": int(bad.sum()), "max_rel": float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-300)))}
+    out["metrics_differ"] = worst
+    return out
+
+
+def from_trace(tr, i, n_steps, dt, settle_step, ult_k0):
+    """The default metrics of traced sample i recomputed from its every-step trace (NaN after a
+    failure, as simulate_batch writes it)."""
+    import numpy as np
+
+    e = np.asarray(tr["e1_norm"][i], np.float64)
+    valid = ~np.isnan(e)
+    k = np.arange(len(e))
+    last = int(np.nonzero(valid)[0][-1]) if valid.any() else 0
+    nanmax = lambda x: float(np.nanmax(np.asarray(x, np.float64))) if valid.any() else -np.inf  # noqa: E731
+    uz = np.asarray(tr["Uz"][i], np.float64)
+    after = valid & (k >= settle_step)
+    ult = valid & (k >= ult_k0)
+    return {
+        "rms_e1": float(np.sqrt(np.nansum(e * e) / (n_steps + 1))),
+        "max_e1": nanmax(e),
+        "final_e1": float(e[last]),
+        "max_e1_after": float(np.max(e[after])) if after.any() else np.nan,
+        "ultimate_e1": float(np.max(e[ult])) if ult.any() else 0.0,
+        "max_U": nanmax(tr["U_norm"][i]),
+        "max_thrust": nanmax(tr["thrust"][i]),
+        "max_tilt": nanmax(tr["tilt"][i]),
+        "time_uz_nonpos": float(np.sum((uz <= 0) & valid & (k < n_steps)) * dt),
+        "max_adapt": nanmax(np.abs(np.asarray(tr["adapt"][i], np.float64))),
+        "max_nn": nanmax(np.abs(np.asarray(tr["nn_term"][i], np.float64))),
+        "max_L2": nanmax(tr["L2"][i]),
+    }
+
+
+def trace_vs_table(table, traces, dtype, n_steps, dt):
+    """Traced samples whose status, fail step or recomputed metrics disagree with the table."""
+    import numpy as np
+
+    settle = int(min(max(round(0.5 * n_steps), 0), n_steps))
+    ult_k0 = n_steps - int(round(0.25 * n_steps))
+    tol = {"float32": 2e-4, "float64": 1e-9}[dtype]  # a float32 trace vs a float32 streaming sum
+    out = {"n_traced": int(len(traces["sample_index"])), "status": 0, "fail_step": 0, "metrics": {}}
+    for i, s in enumerate(traces["sample_index"]):
+        if traces["status"][i] != table["status"][s]:
+            out["status"] += 1
+        if traces["fail_step"][i] != table["fail_step"][s]:
+            out["fail_step"] += 1
+        rec = from_trace(traces, i, n_steps, dt, settle, ult_k0)
+        for k, v in rec.items():
+            t = float(table[k][s])
+            if np.isnan(v) and np.isnan(t):
+                continue
+            if not abs(v - t) <= tol * max(abs(v), abs(t)) + ATOL[dtype] * 10 and not (np.isinf(v) and v == t):
+                out["metrics"].setdefault(k, 0)
+                out["metrics"][k] += 1
+    return out
+
+
+def run_settings(configs, settings, n, t_final, dt, n_traced, work):
+    """One fresh worker process per setting; returns {setting: (out_dir, info)}."""
+    res = {}
+    for name, env_over in settings.items():
+        d = os.path.join(work, name.replace(" ", "_"))
+        os.makedirs(d, exist_ok=True)
+        env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "QUAVJAX_XLA", "JAX_NUM_CPU_DEVICES")}
+        env.update(env_over)
+        env.setdefault("JAX_PLATFORMS", "cpu")
+        env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+        args = json.dumps(dict(configs=configs, n=n, t_final=t_final, dt=dt, n_traced=n_traced, out_dir=d))
+        print(f"setting {name!r}:", flush=True)
+        p = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", args], env=env, text=True,
+                           stdout=None, stderr=subprocess.PIPE, timeout=3600)
+        if p.returncode:
+            raise RuntimeError(f"worker for setting {name!r} failed:\n{p.stderr[-4000:]}")
+        with open(os.path.join(d, "info.json")) as fh:
+            res[name] = (d, json.load(fh))
+    return res
+
+
+def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work=None):
+    """Run and compare; returns a JSON-able report with one row per configuration."""
+    import numpy as np
+
+    settings = dict(SETTINGS if settings is None else settings)
+    work = work or tempfile.mkdtemp(prefix="quavjax-diff-")
+    runs = run_settings(configs, settings, n, t_final, dt, n_traced, work)
+    names = list(settings)
+    n_steps = round(t_final / dt)
+    rows = []
+    from quavjax.params import field_names
+
+    params = set(field_names())
+    for c in configs:
+        nm = name_of(c)
+        row = {"config": nm, **c, "settings": {}, "pairs": {}}
+        tabs = {}
+        for s in names:
+            d, info = runs[s]
+            with np.load(os.path.join(d, nm + ".table.npz")) as z:
+                tabs[s] = {k: z[k] for k in z.files}
+            with np.load(os.path.join(d, nm + ".traces.npz")) as z:
+                tr = {k: z[k] for k in z.files}
+            ci = info["configs"][nm]
+            row["settings"][s] = {
+                "xla_flags": info["xla"]["xla_flags"], "devices": ci["devices"], "wall_s": ci["wall_s"],
+                "statuses": np.bincount(tabs[s]["status"], minlength=4).tolist(),
+                "repeat_differs": ci["repeat_differs"],
+                "trace_vs_table": trace_vs_table(tabs[s], tr, c["dtype"], n_steps, dt),
+            }
+        for a, b in itertools.combinations(names, 2):
+            row["pairs"][f"{a} vs {b}"] = compare_tables(tabs[a], tabs[b], c["dtype"], params, c["integrator"], n_steps)
+        row["ok"] = row_ok(row)
+        rows.append(row)
+    return {"n": n, "t_final": t_final, "dt": dt, "settings": settings, "rows": rows,
+            "all_ok": all(r["ok"] for r in rows)}
+
+
+def row_ok(row):
+    for s in row["settings"].values():
+        tv = s["trace_vs_table"]
+        if s["repeat_differs"] or tv["status"] or tv["fail_step"] or tv["metrics"]:
+            return False
+    for p in row["pairs"].values():
+        if p["status_differs"] or p["fail_step_beyond"] or p["metrics_differ"]:
+            return False
+    return True
+
+
+def print_report(rep):
+    names = list(rep["settings"])
+    print(f"\nN = {rep['n']}, t_final = {rep['t_final']} s, dt = {rep['dt']} s; settings: "
+          + "; ".join(f"{k} = {v or 'quavjax._xla'}" for k, v in rep["settings"].items()))
+    print("| configuration | statuses ok/div/nonfin/unfin | " + " | ".join(f"{p}: status, fail step, metrics"
+          for p in rep["rows"][0]["pairs"]) + " | repeat | trace vs table (status, fail step, metrics) |")
+    print("|---|---|" + "---|" * len(rep["rows"][0]["pairs"]) + "---|---|")
+    for r in rep["rows"]:
+        st = r["settings"][names[0]]["statuses"]
+        def fmt(p):
+            m = "; ".join(f"{k} {v['n']} (rel {v['max_rel']:.1e})" for k, v in p["metrics_differ"].items())
+            return f"{p['status_differs']}, {p['fail_step_differs']} (max shift {p['fail_step_max_shift']}), {m or 0}"
+
+        pairs = " | ".join(fmt(p) for p in r["pairs"].values())
+        rep_d = ", ".join(f"{s}: {'bitwise' if not v['repeat_differs'] else 'DIFFERS ' + ','.join(v['repeat_differs'])}"
+                          for s, v in r["settings"].items())
+        tv = ", ".join(f"{s}: {v['trace_vs_table']['status']}/{v['trace_vs_table']['fail_step']}/"
+                       f"{sum(v['trace_vs_table']['metrics'].values())} of {v['trace_vs_table']['n_traced']}"
+                       for s, v in r["settings"].items())
+        print(f"| {r['config']} | {'/'.join(map(str, st))} | {pairs} | {rep_d} | {tv} |")
+    print(f"\nall configurations agree: {rep['all_ok']}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    ap.add_argument("--ci", action="store_true", help="the covering subset at N = 64 (CI)")
+    ap.add_argument("--n", type=int, default=None)
+    ap.add_argument("--t-final", type=float, default=2.0)
+    ap.add_argument("--dt", type=float, default=0.01)
+    ap.add_argument("--only", default=None, help="run only configurations whose name contains this")
+    ap.add_argument("--setting", action="append", default=[], help="NAME=XLA_FLAGS: an extra setting to compare")
+    ap.add_argument("--json", default=None, help="write the report here")
+    ns = ap.parse_args(argv)
+    if ns.worker:
+        a = json.loads(ns.worker)
+        worker(a["configs"], a["n"], a["t_final"], a["dt"], a["n_traced"], a["out_dir"])
+        return 0
+    configs = covering_matrix() if ns.ci else full_matrix()
+    if ns.only:
+        configs = [c for c in configs if ns.only in name_of(c)]
+    n = ns.n or (64 if ns.ci else 2048)
+    settings = dict(SETTINGS)
+    for s in ns.setting:
+        k, _, v = s.partition("=")
+        settings[k] = {"QUAVJAX_XLA": "0", "XLA_FLAGS": v}
+    t0 = time.perf_counter()
+    rep = harness(configs, settings, n=n, t_final=ns.t_final, dt=ns.dt)
+    rep["wall_s"] = time.perf_counter() - t0
+    print_report(rep)
+    if ns.json:
+        with open(ns.json, "w") as fh:
+            json.dump(rep, fh, indent=1)
+    return 0 if rep["all_ok"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
