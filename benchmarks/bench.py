@@ -115,26 +115,30 @@ def _block_for(n_local, cap=2048):
 
 
 def _blocked_kernel_fn(jax, steps, dt, unroll, n, n_dev, cap=2048):
-    """The kernel as simulate_batch runs it: the sample axis split over the devices
-    (shard_map), each device looping (lax.map) over blocks of a cache-sized number of samples
-    (vmap of the scan), so a block's state and parameters stay in L2 for all its steps."""
-    from jax.sharding import PartitionSpec
-
+    """The kernel as simulate_batch runs it: the sample axis split into one contiguous share per
+    device, each share run on its device by the same single-device program (dispatched to the
+    devices in turn, so they run together), which loops (lax.map) over blocks of a cache-sized
+    number of samples (vmap of the scan), so a block's state and parameters stay in L2."""
     one = _kernel_fn(jax, steps, dt, unroll)
     block = _block_for(n // n_dev, cap)
 
+    @jax.jit
     def local(pb, setup):
         m = jax.tree.leaves(pb)[0].shape[0]
         sp = jax.tree.map(lambda x: x.reshape((m // block, block) + x.shape[1:]), pb)
         out = jax.lax.map(lambda q: one(q, setup), sp)
         return jax.tree.map(lambda x: x.reshape((m,) + x.shape[2:]), out)
 
-    if n_dev == 1:
-        return jax.jit(local), block
-    mesh = jax.make_mesh((n_dev,), ("s",))
-    fn = jax.shard_map(local, mesh=mesh, in_specs=(PartitionSpec("s"), PartitionSpec()),
-                       out_specs=PartitionSpec("s"), check_vma=False)
-    return jax.jit(fn), block
+    devs = jax.devices()
+
+    def fn(pb, setup):
+        if not isinstance(pb, list):  # host batch -> one share per device (done once, before timing)
+            share = n // n_dev
+            return [jax.device_put((jax.tree.map(lambda x: x[d * share:(d + 1) * share], pb), setup), dev)
+                    for d, dev in enumerate(devs)]
+        return [local(*args) for args in pb]
+
+    return fn, block
 
 
 # --------------------------------------------------------------------------- workers
@@ -152,8 +156,11 @@ def w_kernel(a):
         fn, block = _kernel_fn(jax, steps, 1e-3, a.get("unroll", 1)), None
     else:
         fn, block = _blocked_kernel_fn(jax, steps, 1e-3, a.get("unroll", 1), n, n_dev)
-    pb = _shard(jax, workload.params_batch(n, seed=0))
     setup = sim.make_setup()
+    if block is None:
+        pb = _shard(jax, workload.params_batch(n, seed=0))
+    else:
+        pb = fn(workload.params_batch(n, seed=0), setup)  # the per-device shares, placed once
     t0 = time.perf_counter()
     jax.block_until_ready(fn(pb, setup))
     compile_s = time.perf_counter() - t0

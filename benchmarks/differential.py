@@ -22,9 +22,9 @@ that the two choose the same). Any XLA setting can be added with --setting NAME=
 from __future__ import annotations
 
 import argparse
+import os
 import itertools
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -194,6 +194,7 @@ def compare_tables(ta, tb, dtype, params, integrator, n_steps):
             a, b = ta[k][bad].astype(float), tb[k][bad].astype(float)
             worst[k] = {"n": int(bad.sum()), "max_rel": float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-300)))}
     out["metrics_differ"] = worst
+    out["bitwise"] = all(np.array_equal(ta[k], tb[k], equal_nan=True) for k in ta)
     return out
 
 
@@ -233,7 +234,8 @@ def trace_vs_table(table, traces, dtype, n_steps, dt):
     settle = int(min(max(round(0.5 * n_steps), 0), n_steps))
     ult_k0 = n_steps - int(round(0.25 * n_steps))
     tol = {"float32": 2e-4, "float64": 1e-9}[dtype]  # a float32 trace vs a float32 streaming sum
-    out = {"n_traced": int(len(traces["sample_index"])), "status": 0, "fail_step": 0, "metrics": {}}
+    out = {"n_traced": int(len(traces["sample_index"])), "status": 0, "fail_step": 0, "metrics": {},
+           "not_bitwise": int(np.sum(~traces["reproduces_table"]))}  # simulate_batch's own bit check
     for i, s in enumerate(traces["sample_index"]):
         if traces["status"][i] != table["status"][s]:
             out["status"] += 1
@@ -250,9 +252,10 @@ def trace_vs_table(table, traces, dtype, n_steps, dt):
     return out
 
 
-def run_settings(configs, settings, n, t_final, dt, n_traced, work):
-    """One fresh worker process per setting; returns {setting: (out_dir, info)}."""
-    res = {}
+def run_settings(configs, settings, n, t_final, dt, n_traced, work, parallel=True):
+    """One fresh worker process per setting (run side by side: compilation is mostly one core
+    each); returns {setting: (out_dir, info)}."""
+    procs = {}
     for name, env_over in settings.items():
         d = os.path.join(work, name.replace(" ", "_"))
         os.makedirs(d, exist_ok=True)
@@ -261,11 +264,20 @@ def run_settings(configs, settings, n, t_final, dt, n_traced, work):
         env.setdefault("JAX_PLATFORMS", "cpu")
         env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
         args = json.dumps(dict(configs=configs, n=n, t_final=t_final, dt=dt, n_traced=n_traced, out_dir=d))
-        print(f"setting {name!r}:", flush=True)
-        p = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", args], env=env, text=True,
-                           stdout=None, stderr=subprocess.PIPE, timeout=3600)
-        if p.returncode:
-            raise RuntimeError(f"worker for setting {name!r} failed:\n{p.stderr[-4000:]}")
+        log = open(os.path.join(d, "worker.log"), "w")
+        procs[name] = (d, log, subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", args], env=env,
+                                                text=True, stdout=log, stderr=subprocess.STDOUT))
+        if not parallel:
+            procs[name][2].wait()
+    res = {}
+    for name, (d, log, p) in procs.items():
+        rc = p.wait(timeout=3600)
+        log.close()
+        with open(os.path.join(d, "worker.log")) as fh:
+            text = fh.read()
+        print(f"setting {name!r}:\n{text}", flush=True)
+        if rc:
+            raise RuntimeError(f"worker for setting {name!r} failed:\n{text[-4000:]}")
         with open(os.path.join(d, "info.json")) as fh:
             res[name] = (d, json.load(fh))
     return res
@@ -312,7 +324,7 @@ def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work
 def row_ok(row):
     for s in row["settings"].values():
         tv = s["trace_vs_table"]
-        if s["repeat_differs"] or tv["status"] or tv["fail_step"] or tv["metrics"]:
+        if s["repeat_differs"] or tv["status"] or tv["fail_step"] or tv["metrics"] or tv["not_bitwise"]:
             return False
     for p in row["pairs"].values():
         if p["status_differs"] or p["fail_step_beyond"] or p["metrics_differ"]:
@@ -325,20 +337,21 @@ def print_report(rep):
     print(f"\nN = {rep['n']}, t_final = {rep['t_final']} s, dt = {rep['dt']} s; settings: "
           + "; ".join(f"{k} = {v or 'quavjax._xla'}" for k, v in rep["settings"].items()))
     print("| configuration | statuses ok/div/nonfin/unfin | " + " | ".join(f"{p}: status, fail step, metrics"
-          for p in rep["rows"][0]["pairs"]) + " | repeat | trace vs table (status, fail step, metrics) |")
+          for p in rep["rows"][0]["pairs"]) + " | repeat | trace vs table (status, fail step, metrics, not bitwise) |")
     print("|---|---|" + "---|" * len(rep["rows"][0]["pairs"]) + "---|---|")
     for r in rep["rows"]:
         st = r["settings"][names[0]]["statuses"]
         def fmt(p):
             m = "; ".join(f"{k} {v['n']} (rel {v['max_rel']:.1e})" for k, v in p["metrics_differ"].items())
-            return f"{p['status_differs']}, {p['fail_step_differs']} (max shift {p['fail_step_max_shift']}), {m or 0}"
+            same = " (bitwise)" if p.get("bitwise") else ""
+            return f"{p['status_differs']}, {p['fail_step_differs']} (max shift {p['fail_step_max_shift']}), {m or 0}{same}"
 
         pairs = " | ".join(fmt(p) for p in r["pairs"].values())
         rep_d = ", ".join(f"{s}: {'bitwise' if not v['repeat_differs'] else 'DIFFERS ' + ','.join(v['repeat_differs'])}"
                           for s, v in r["settings"].items())
         tv = ", ".join(f"{s}: {v['trace_vs_table']['status']}/{v['trace_vs_table']['fail_step']}/"
-                       f"{sum(v['trace_vs_table']['metrics'].values())} of {v['trace_vs_table']['n_traced']}"
-                       for s, v in r["settings"].items())
+                       f"{sum(v['trace_vs_table']['metrics'].values())}/{v['trace_vs_table']['not_bitwise']} of "
+                       f"{v['trace_vs_table']['n_traced']}" for s, v in r["settings"].items())
         print(f"| {r['config']} | {'/'.join(map(str, st))} | {pairs} | {rep_d} | {tv} |")
     print(f"\nall configurations agree: {rep['all_ok']}")
 

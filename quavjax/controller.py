@@ -56,10 +56,12 @@ def control(law: str, params, basis: rbf.Basis, err: Errors, adapt):
         return U, dpsi, S, gain
     if law == "matrix":
         phi = rbf.features(basis, err.chi)
-        nn = adapt.T @ phi
+        # W^T varpi and ||varpi||^2 as elementwise sums, not dot ops: XLA's CPU fusion (ynn, on by
+        # default) compiles small dots differently per program, which changed the last bits
+        nn = jnp.sum(adapt * phi[:, None], axis=0)
         U = -params.kappa2 * e2 - nn  # U = -kappa2 e2 - W^T varpi
         dW = params.Gamma * (jnp.outer(phi, e2) - params.sigma * adapt)  # Gamma (varpi e2^T - sigma W)
-        return U, dW, jnp.dot(phi, phi), jnp.sqrt(_dot3(nn, nn))
+        return U, dW, jnp.sum(phi * phi), jnp.sqrt(_dot3(nn, nn))
     raise ValueError(f"law must be one of {LAWS}, got {law!r}")
 
 

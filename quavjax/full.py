@@ -175,7 +175,7 @@ def attitude_control(eta, omega, psi_a, ref, params, basis: rbf.Basis):
     S_a = rbf.sq_norm(basis, jnp.concatenate([eta, eta2, dalpha]))  # ||varpi_a||^2 on R^9
     v = (params.kappa4 + params.gamma_a * psi_a * S_a) * e2
     tau = -params.inertia * body_rates(eta, v)  # (5.7), I diagonal
-    dpsi_a = params.gamma_a * S_a * jnp.dot(e2, e2) - params.beta_a * psi_a  # (5.8)
+    dpsi_a = params.gamma_a * S_a * jnp.sum(e2 * e2) - params.beta_a * psi_a  # (5.8)
     return tau, dpsi_a, S_a
 
 

@@ -8,14 +8,14 @@ import pathlib
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared"
+DATA = pathlib.Path(__file__).resolve().parent / "data"  # copies of reference data, provenance in data/README.md
 
 
 @pytest.fixture(scope="session")
 def golden():
     import json
 
-    return json.loads((SHARED / "paper" / "golden.json").read_text())
+    return json.loads((DATA / "golden.json").read_text())
 
 
 @pytest.fixture(scope="session")

@@ -160,15 +160,22 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
     else:
         dtype = jnp.result_type(p.kappa1)
 
-        def outer(carry, _):
-            # the record is computed beside the inner loop from the carried state, so the inner
-            # loop's body is the table pass's body, op for op (same rounding, same bits)
-            k, y = carry[0], carry[1]
-            sig = sim.signals_and_rate(k.astype(dtype) * dt, y, p, setup, model=model, law=law)[0]
-            carry, _ = jax.lax.scan(step, carry, None, length=every, unroll=unroll)
-            return carry, record(sig, y)
+        def rec_of(k, y):
+            return record(sim.signals_and_rate(k.astype(dtype) * dt, y, p, setup, model=model, law=law)[0], y)
 
-        carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
+        # the records are computed beside the stepping loop from the carried states, so the loop
+        # body is the table pass's body op for op (XLA fuses, and so rounds, it the same way)
+        if every == 1:  # an inner loop of one step would be inlined into the outer body: emit states
+            carry, (ks, ys) = jax.lax.scan(lambda c, _: (step(c, _)[0], (c[0], c[1])), init(), None,
+                                           length=n_steps, unroll=unroll)
+            recs = jax.vmap(rec_of)(ks, ys)
+        else:
+            def outer(carry, _):
+                rec = rec_of(carry[0], carry[1])
+                carry, _ = jax.lax.scan(step, carry, None, length=every, unroll=unroll)
+                return carry, rec
+
+            carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
     carry, sig = final(carry)
     _, y, _, mc, status, fstep = carry
     out = {}
