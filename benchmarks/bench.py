@@ -354,7 +354,7 @@ def _subsample_error(jax, pb, idx, ys_p, ts, t_final):
             sub = accuracy._take(accuracy._host(pb), idx, jnp.float64)
             _REF_CACHE[key] = accuracy._scipy_reference(
                 sub, ts, t_final=t_final, model="intermediary", law="scalar",
-                reference=None, basis=None, rtol=1e-12, atol=1e-12)
+                reference=None, basis=None, rtol=1e-12, atol=1e-12)[:, :, :3]  # positions of the states
     ref = _REF_CACHE[key]
     return float(np.max(np.linalg.norm(np.asarray(ys_p, np.float64) - ref, axis=-1)))
 

@@ -1,6 +1,7 @@
 """Process-level JAX settings, applied before the first array exists.
 
-x64 (``precision=float64``), the platform, the host device count (``XLA_FLAGS``) and the
+x64 (``precision=float64``), the platform, the host device count (``jax_num_cpu_devices``, set
+by quavjax._xla with its other CPU settings), XLA flags and the
 persistent compilation cache are process-wide in JAX. The app calls ``configure`` at the
 start of every job, before it imports anything that builds arrays. Settings that JAX fixes
 when its backend starts (platform, device count, XLA flags) are fixed by the first job of a
