@@ -412,17 +412,20 @@ def simulate_batch(
       ceil(N / chunk_size) equal chunks, each rounded up to a multiple of block_size x devices
       (the last chunk is padded by repeating its last sample). Memory is bounded by it, not by N.
     save_traces: int m (m evenly spaced samples) or a list of sample indices whose decimated
-      traces (every ``trace_every`` steps; default: at most ~2000 points) are kept:
+      traces (every ``trace_every`` steps; default: at most ~2000 points) are kept, re-run after
+      the table by the table's own block program on their own block, so their status, fail step
+      and metrics are the table's bit for bit (checked: ``traces["reproduces_table"]``, and a
+      warning if not):
       t, ||e1||, e1, p, ||U||, Uz, thrust, tilt (of the realised input), psi_hat (or ||W||), NN
       term, L2.
     worst_traces, worst_by: also keep the traces of the k worst samples (failed ones first,
-      then the largest ``worst_by``), re-simulated after the run.
+      then the largest ``worst_by``), re-run the same way.
     extras: an optional pytree with the sample axis on every leaf, passed to metrics as ctx.extras.
     out_dir: stream each finished chunk atomically to out_dir/chunk_*.npz; a rerun with the same
       inputs resumes (finished chunks are loaded, not recomputed).
     progress: a progress line over chunks on stderr (samples/s, sample-steps/s, ETA).
-    devices: None (all local devices), an int (the first n) or a list of devices; the sample
-      axis is sharded over them (NamedSharding over a 1-D Mesh).
+    devices: None (all local devices), an int (the first n) or a list of devices; each chunk is
+      split into one contiguous share per device, all run by the same single-device program.
     blowup: a sample whose |state component| exceeds this is flagged diverged (status 1).
     block_size: samples per compiled block (each device runs its share of a chunk as a loop over
       blocks of this size); results are bitwise independent of chunk_size and of the device
