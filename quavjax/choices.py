@@ -1,4 +1,4 @@
-"""The [choice]s of EQUATIONS.md in force for a run, stated in words for reports."""
+"""The [choice]s of docs/equations.md in force for a run, stated in words for reports."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def choices_in_force(params, *, model, law, reference, basis, dt, t_final) -> li
     b_c = np.asarray(basis.centres)
     diagonal = bool(np.allclose(b_c, b_c[:, :1]))
     lines = [
-        f"Damping K = diag{_fmt(params.K)} kg/s (the paper gives no value; EQUATIONS.md nominal 0.25 per axis).",
+        f"Damping K = diag{_fmt(params.K)} kg/s (the paper gives no value; docs/equations.md nominal 0.25 per axis).",
         f"Initial position p0 = {_fmt(params.p0)} m and velocity v0 = {_fmt(params.v0)} m/s "
         "(the paper writes 'υ1(0) = 0.3', 'υ2(0) = 0.5': read as every component).",
         "The paper's 'υr(0) = [0.35, 0.35, 0.35]' contradicts its reference p_r(0) = [0, 5, 0]; "

@@ -1,7 +1,7 @@
 """The `full` cascaded quadrotor: attitude dynamics, the appendix's adaptive NN attitude
 controller, a command filter, rotor mixing with limits and optional motor lag.
 
-EQUATIONS.md, Appendix (5.1)-(5.8) and rotor mixing (2.4). One evaluation, given the position
+docs/equations.md, Appendix (5.1)-(5.8) and rotor mixing (2.4). One evaluation, given the position
 controller's request U (3.14):
 
 1. Commands (5.3) = (4.1): eta_re = [phi_re, theta_re, yaw] and u_cmd = m ||U|| (3.3), shaped

@@ -1,7 +1,7 @@
 """Fixed-step classical RK4 over pytree states, scanned with lax.scan.
 
 ``compensated=True`` carries a Kahan compensation term for the state update, which keeps
-float32 roundoff from growing with the number of steps (EQUATIONS notes: 3e-4 m at
+float32 roundoff from growing with the number of steps (the paper material notes 3e-4 m at
 dt = 1e-3 uncompensated over 20 s).
 
 Also here: one Dormand-Prince 5(4) step with its error estimate and dense output, the

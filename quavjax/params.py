@@ -23,7 +23,7 @@ VECTOR_FIELDS = (
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Closed-loop parameters (EQUATIONS.md symbols; SI units).
+    """Closed-loop parameters (docs/equations.md symbols; SI units).
 
     kappa1, kappa2: backstepping gains (3.6), (3.14). gamma, beta: scalar-law gains (3.15).
     K (3,): damping diag(Kx, Ky, Kz) [kg/s]. m [kg], g [m/s^2]. p0, v0 (3,): initial state.
@@ -34,7 +34,7 @@ class Params:
       before (4.1) (-inf = (4.1) as printed, whose arctan flips theta's branch when Uz < 0).
     wind (3,): constant external acceleration disturbance [m/s^2] added to (2.3).
 
-    The `full` model (quavjax/full.py; EQUATIONS Appendix (5.1)-(5.8) and (2.4)); no effect on
+    The `full` model (quavjax/full.py; docs/equations.md, Appendix (5.1)-(5.8) and (2.4)); no effect on
     the other models:
     inertia (3,): diag(Ix, Iy, Iz) [kg m^2]. rotor_b [N s^2], rotor_d [N m s^2], arm l [m]:
       rotor mixing (2.4). omega_max [rad/s]: rotor-speed limit (inf = none).
@@ -126,7 +126,7 @@ def field_names() -> tuple[str, ...]:
 
 
 def paper_params() -> Params:
-    """The paper's Section 4 values (EQUATIONS.md), with its [choice]s: K = 0.25 per axis,
+    """The paper's Section 4 values (docs/equations.md), with its [choice]s: K = 0.25 per axis,
     p0 = 0.3·1, v0 = 0.5·1, yaw = pi/4, comparison law Gamma = 3, sigma = 2."""
     return Params().as_arrays()
 

@@ -12,7 +12,7 @@ def test_paper_reproduction_facts_and_figures(tmp_path):
     r = run_paper(t_final=6.0, dt=2e-3, save_every=1)
     f = r.facts
     fs = f["scalar"]
-    # U(0) of the paper's case (EQUATIONS.md worked check)
+    # U(0) of the paper's case (docs/equations.md worked check)
     np.testing.assert_allclose(fs["U0"], [-10.8, 1009.2, -58.8], rtol=1e-5)
     # NN inactive: chi never within ~4.9 of a centre, so psi_hat is pure decay and the laws agree
     assert 4.5 < fs["min_chi_centre_distance"] < 5.5

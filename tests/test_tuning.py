@@ -10,7 +10,7 @@ from quavjax.analysis.tuning import run_tuning
 
 def test_tuned_gains_beat_the_paper_on_a_held_out_set(tmp_path):
     # With a thrust limit of 20 N the paper's gains are clearly not optimal: kappa1 = 18 turns the
-    # initial 4.7 m error into e2(0) of about 84 m/s and a ~500 N thrust demand (EQUATIONS.md).
+    # initial 4.7 m error into e2(0) of about 84 m/s and a ~500 N thrust demand (docs/equations.md).
     r = run_tuning(box={"K": (0.0, 1.0), "m": (0.4, 0.6)}, n_train=8, n_test=24, n_iters=25, lr=0.1, seed=0,
                    t_final=2.0, dt=1e-2, thrust_limit=20.0)
     s = r.summary_stats

@@ -1,6 +1,6 @@
 """Theorem 1 held against simulation, sample by sample: the SGUUB constants and the bound.
 
-Per sample (EQUATIONS.md, (3.12)-(3.27)):
+Per sample (docs/equations.md, (3.12)-(3.27)):
   a  = min{2 kappa1 - 1, 2 kappa2 - 2, beta}                       (3.26)  no bound if a <= 0
   f(chi) = -(1/m) K v - g e3 - d alpha_e/dt (+ wind)              (3.12), chi = [v, d alpha_e/dt]
   eps(chi) = f(chi) - Psi^T varpi(chi) on a compact set Omega      (3.13)
@@ -589,8 +589,9 @@ def run_bound_check(
 
     Psis, c1s_dev = _fit_all(pb, setup.basis, chis, mask, psi_choices, jnp.asarray(ridge, dtype), min_c_steps)
     # c on the pass-1 points recomputed on the host in NumPy from the fitted Psi: an independent
-    # check of the device value (XLA CPU once returned garbage for the Psi = 0 branch, see
-    # c_exact's Psi=None path) and the value used from here on
+    # check of the device value, and the value used from here on. (A 1e87 for Psi = 0 was seen
+    # once in the first round, before the 512-bit vector flag existed and in a path without
+    # arctan; it does not reproduce under any XLA setting now: device and host agree to 1.5e-7.)
     c1_host = _c_host(np.asarray(Psis), np.asarray(chis), np.asarray(mask), pb, setup.basis)
     with np.errstate(divide="ignore", invalid="ignore"):
         c1_discrepancy = float(np.nanmax(np.abs(np.asarray(c1s_dev) - c1_host) / np.abs(c1_host)))

@@ -1,7 +1,7 @@
 """Gain-condition study: are Theorem 1's kappa1 > 1/2, kappa2 > 1 needed, and where does the
 loop break?
 
-Theory (EQUATIONS.md): with the NN term off, U = -kappa2 e2 is a PD law on position. Per axis
+Theory (docs/equations.md): with the NN term off, U = -kappa2 e2 is a PD law on position. Per axis
 the error dynamics of the `intermediary` model are linear,
     d/dt [e1, e2] = [[-k1, 1], [k1 (k - k1), k1 - k2 - k]] [e1, e2] + forcing,   k = K_i / m,
 with trace -(k2 + k) and determinant k1 k2: asymptotically stable iff k1 > 0 and
@@ -19,7 +19,7 @@ quavjax.mc.simulate_batch and classifies each run:
             growing: the tail's max ||e1|| exceeds `growth` times the max over the window
             before it ([1 - 2 tail, 1 - tail) t_final) and track_tol
 Default track_tol = 1 m: with gains of order 1 the steady z-offset g/(kappa1 kappa2) of the
-gravity term the NN barely cancels (EQUATIONS.md) is itself about 1 m; the table keeps
+gravity term the NN barely cancels (docs/equations.md) is itself about 1 m; the table keeps
 ultimate ||e1|| / (g/(kappa1 kappa2)) for that comparison.
 Rates per region come with Clopper-Pearson intervals.
 """

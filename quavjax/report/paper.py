@@ -158,7 +158,7 @@ def section(result, outdir) -> Section:
     text = (
         "The paper's Section 4 case: helix reference, κ1 = 18, κ2 = 12, γ = 3, β = 2, ψ̂(0) = 0.6, "
         "16 RBF nodes, solved with fixed-step RK4. Every number below is measured by this run.\n\n"
-        "Choices in force (EQUATIONS.md [choice]):\n\n" + "\n".join(f"- {c}" for c in result.choices)
+        "Choices in force (docs/equations.md [choice]):\n\n" + "\n".join(f"- {c}" for c in result.choices)
     )
     return Section("paper", "Paper reproduction (Section 4, Figures 2-7)", text, figs, [table], verdicts,
                    data={"facts": f, "choices": result.choices})

@@ -48,7 +48,7 @@ def section(meta: dict) -> Section:
         lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
     pc = meta.get("paper_choices") or []
     if pc and "paper" not in meta.get("analyses", []):  # the paper section lists its own
-        lines += ["", "The paper's open [choice]s as used in this run (EQUATIONS.md):", ""] + [f"- {c}" for c in pc]
+        lines += ["", "The paper's open [choice]s as used in this run (docs/equations.md):", ""] + [f"- {c}" for c in pc]
     lines += ["", "The full composed configuration:", "", "```yaml", meta.get("config_yaml", "").rstrip(), "```"]
     tables = []
     choices = meta.get("choices") or {}
