@@ -138,6 +138,7 @@ def run_config(c, n, t_final, dt, n_traced):
 
 
 def worker(configs, n, t_final, dt, n_traced, out_dir):
+    import jax
     import numpy as np
 
     import quavjax  # noqa: F401  (applies quavjax's settings unless QUAVJAX_XLA=0)
@@ -150,6 +151,7 @@ def worker(configs, n, t_final, dt, n_traced, out_dir):
         np.savez(os.path.join(out_dir, nm + ".table.npz"), **table)
         np.savez(os.path.join(out_dir, nm + ".traces.npz"), **traces)
         info["configs"][nm] = {"repeat_differs": repeat, "wall_s": wall, "devices": ndev}
+        jax.clear_caches()  # hundreds of compiled programs in one process exhaust LLVM's JIT memory maps
         print(f"  {nm}: {wall:.1f} s, statuses {np.bincount(table['status'], minlength=4).tolist()}", flush=True)
     with open(os.path.join(out_dir, "info.json"), "w") as fh:
         json.dump(info, fh)
