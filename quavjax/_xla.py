@@ -9,8 +9,10 @@ What quavjax sets, and only before JAX starts its backend (``configure``, called
   axis of ``simulate_batch`` is split over the cores.
 
 Both are checked by the differential harness (``benchmarks/differential.py``, run small by
-``tests/test_xla_settings.py`` on every CI run): every model x law x integrator x disturbance x
-dtype gives the same table with and without them (statuses equal, metrics to rounding).
+``tests/test_xla_settings.py`` on every CI run). On the CI subset (N = 64) every table is the same
+bit for bit with and without them. On the full matrix at N = 256, ynn fusion changes rounding,
+and the full model and the matrix law with dopri5 amplify it on some samples
+(benchmarks/results/differential-full-n256.json).
 
 What quavjax never sets: ``--xla_cpu_prefer_vector_width=512``. In jaxlib 0.10.2 it miscompiles
 ``jnp.arctan`` (HLO ``atan2(x, broadcast(1))``): the fused kernel calls XLA's CPU intrinsic
