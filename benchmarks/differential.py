@@ -9,10 +9,21 @@ runs the same seeded batch once per XLA setting, each setting in a fresh process
 flags when the backend starts), and checks:
 
 1. across settings: the same status and fail step for every sample, and every metric equal to
-   within RTOL[dtype] relative (abs floor ATOL) on the samples that are ok in both;
+   within RTOL[dtype] relative (abs floor ATOL; dopri5: RTOL_DOPRI5, ATOL_DOPRI5) on the samples that are ok in both;
 2. repeat: two identical simulate_batch calls in one process give identical bits;
 3. trace vs table: every traced sample (some chosen, the worst ones) has the table's status and
    fail step, and the metrics recomputed from its every-step trace equal the table's (to RTOL).
+
+Rounding-sensitive samples. A different XLA setting fuses the same computation differently, and
+XLA CPU contracts a*b+c into one FMA inside a fusion, so two settings round differently. Most
+samples do not care; a sample on a knife edge (a divergence that reaches the blow-up threshold
+near t_final, a shared dopri5 step sequence, noise that steers a marginal loop) can change its
+answer under any rounding-level change, and no setting can be asked to reproduce it. Where two
+settings disagree, the harness re-runs those configurations under the first setting with every
+continuous input perturbed by PERTURB_ULPS ulps (two random sign patterns): a sample whose answer
+moves beyond the tolerances under that perturbation is rounding-sensitive. Differences between
+settings on rounding-sensitive samples are counted and reported; any difference on a sample that
+is not rounding-sensitive fails the configuration.
 
 Settings: "none" (XLA's defaults, one CPU device: QUAVJAX_XLA=0, XLA_FLAGS empty) and "quavjax"
 (what importing quavjax and the command line both choose: quavjax._xla; the test suite checks
@@ -41,14 +52,19 @@ DTYPES = ("float32", "float64")
 # Cross-setting tolerance on the metrics of samples ok in both. Fixed-step RK4: float rounding
 # (a max or sum over hundreds of steps). dopri5: its accept/reject decisions are a discontinuous
 # function of rounding, so a different rounding can take another step sequence: then the
-# answers agree to the solver's tolerance, not to rounding (1e3 x rtol).
+# answers agree to the solver's tolerance, not to rounding (1e3 x its rtol |x| + atol; atol = rtol).
 RTOL = {"float32": 1e-4, "float64": 1e-9}
-RTOL_DOPRI5 = {"float32": 1e-2, "float64": 1e-5}
-SOLVER_RTOL = {"float32": 1e-5, "float64": 1e-8}
 ATOL = {"float32": 1e-5, "float64": 1e-11}
+SOLVER_RTOL = {"float32": 1e-5, "float64": 1e-8}
+RTOL_DOPRI5 = {k: 1e3 * v for k, v in SOLVER_RTOL.items()}
+ATOL_DOPRI5 = RTOL_DOPRI5
 # fail step of a diverging sample: the step at which |state| first passes blowup moves with
 # rounding once the growth is fast; allowed to move by this fraction of the horizon
 FAIL_STEP_FRAC = 0.02
+# the rounding envelope: continuous inputs times (1 +- PERTURB_ULPS eps), PERTURB_SEEDS sign patterns
+PERTURB_ULPS = 4
+PERTURB_SEEDS = (1, 2)
+NOT_PERTURBED = ("dist_seed", "noise_period", "delay")  # a seed, and times that pick sensor/delay steps
 REFERENCE = {"full": {"kind": "hover", "point": [0.0, 0.0, 1.0]}}  # the others: the paper's helix
 
 SETTINGS = {"none": {"QUAVJAX_XLA": "0", "XLA_FLAGS": ""}, "quavjax": {}}
@@ -113,7 +129,27 @@ def batch_for(c, n, seed=0):
     return b
 
 
-def run_config(c, n, t_final, dt, n_traced):
+def perturbed(b, seed, ulps=PERTURB_ULPS):
+    """The batch with every continuous input field multiplied by (1 +- ulps eps), random signs."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from quavjax.params import field_names
+
+    rng = np.random.default_rng(1000 + seed)
+    new = {}
+    for k in field_names():
+        x = jnp.asarray(getattr(b, k))
+        if k in NOT_PERTURBED or not jnp.issubdtype(x.dtype, jnp.floating):
+            continue
+        sign = jnp.asarray(rng.choice([-1.0, 1.0], size=x.shape), x.dtype)
+        new[k] = x * (1 + ulps * jnp.finfo(x.dtype).eps * sign)
+    return b.replace(**new)
+
+
+def run_config(c, n, t_final, dt, n_traced, perturb=None):
+    """The config's batch under simulate_batch (twice: the repeat check), or with perturb=seed
+    once, perturbed, without traces. Returns (table, traces, repeat_differs, wall_s, devices)."""
     import jax
     import numpy as np
 
@@ -126,18 +162,24 @@ def run_config(c, n, t_final, dt, n_traced):
     if c["integrator"] == "dopri5":
         kw.update(rtol=SOLVER_RTOL[c["dtype"]], max_steps=20_000)
     kw["reference"] = REFERENCE.get(c["model"])
+    if perturb is not None:
+        kw.update(save_traces=0, worst_traces=0)
     with jax.enable_x64(c["dtype"] == "float64"):
         b = batch_for(c, n)
+        if perturb is not None:
+            b = perturbed(b, perturb)
         t0 = time.perf_counter()
         r1 = q.simulate_batch(b, **kw)
         wall = time.perf_counter() - t0
+        table = {k: np.asarray(v) for k, v in r1.table.items()}
+        if perturb is not None:
+            return table, {}, [], wall, len(jax.devices())
         r2 = q.simulate_batch(b, **kw)
-    table = {k: np.asarray(v) for k, v in r1.table.items()}
     repeat = sorted(k for k in table if not np.array_equal(table[k], np.asarray(r2.table[k]), equal_nan=True))
     return table, dict(r1.traces), repeat, wall, len(jax.devices())
 
 
-def worker(configs, n, t_final, dt, n_traced, out_dir):
+def worker(configs, n, t_final, dt, n_traced, out_dir, perturb=()):
     import jax
     import numpy as np
 
@@ -146,8 +188,15 @@ def worker(configs, n, t_final, dt, n_traced, out_dir):
 
     info = {"xla": _xla.status(), "configs": {}}
     for c in configs:
-        table, traces, repeat, wall, ndev = run_config(c, n, t_final, dt, n_traced)
         nm = name_of(c)
+        for seed in perturb:  # the rounding envelope only
+            table, _, _, wall, _ = run_config(c, n, t_final, dt, n_traced, perturb=seed)
+            np.savez(os.path.join(out_dir, f"{nm}.p{seed}.table.npz"), **table)
+            print(f"  {nm} perturbed ({seed}): {wall:.1f} s", flush=True)
+            jax.clear_caches()
+        if perturb:
+            continue
+        table, traces, repeat, wall, ndev = run_config(c, n, t_final, dt, n_traced)
         np.savez(os.path.join(out_dir, nm + ".table.npz"), **table)
         np.savez(os.path.join(out_dir, nm + ".traces.npz"), **traces)
         info["configs"][nm] = {"repeat_differs": repeat, "wall_s": wall, "devices": ndev}
@@ -174,28 +223,53 @@ def _close(a, b, rtol, atol):
     return ok | both_nan | same_inf
 
 
-def compare_tables(ta, tb, dtype, params, integrator, n_steps):
-    """Differences of table b against table a: statuses, fail steps, metrics on jointly-ok rows."""
+def sample_differs(ta, tb, dtype, params, integrator, n_steps):
+    """Per sample: True where table b's answer differs from table a's beyond the tolerances
+    (status, fail step beyond FAIL_STEP_FRAC of the horizon, a metric of a jointly-ok row);
+    and {metric: mask} of the metric differences."""
+    import numpy as np
+
+    rtol, atol = ((RTOL_DOPRI5, ATOL_DOPRI5) if integrator == "dopri5" else (RTOL, ATOL))
+    rtol, atol = rtol[dtype], atol[dtype]
+    shift = np.abs(ta["fail_step"].astype(np.int64) - tb["fail_step"])
+    ok = (ta["status"] == 0) & (tb["status"] == 0)
+    per_metric = {}
+    for k in ta:
+        if k in METRIC_SKIP or k in params or ta[k].dtype.kind not in "fi":
+            continue
+        bad = ~_close(ta[k], tb[k], rtol, atol) & ok
+        if bad.any():
+            per_metric[k] = bad
+    any_metric = np.zeros(len(ta["status"]), bool)
+    for m in per_metric.values():
+        any_metric |= m
+    return (ta["status"] != tb["status"]) | (shift > FAIL_STEP_FRAC * n_steps) | any_metric, per_metric
+
+
+def compare_tables(ta, tb, dtype, params, integrator, n_steps, sensitive=None):
+    """Differences of table b against table a: statuses, fail steps, metrics on jointly-ok rows.
+    With ``sensitive`` (a per-sample mask of rounding-sensitive samples), "unexplained" counts
+    the samples that differ beyond the tolerances and are not rounding-sensitive."""
     import numpy as np
 
     out = {}
-    rtol = (RTOL_DOPRI5 if integrator == "dopri5" else RTOL)[dtype]
     s_diff = ta["status"] != tb["status"]
     shift = np.abs(ta["fail_step"].astype(np.int64) - tb["fail_step"])
     out["status_differs"] = int(s_diff.sum())
     out["fail_step_differs"] = int((shift > 0).sum())
     out["fail_step_max_shift"] = int(shift.max(initial=0))
     out["fail_step_beyond"] = int((shift > FAIL_STEP_FRAC * n_steps).sum())
-    ok = (ta["status"] == 0) & (tb["status"] == 0)
+    differs, per_metric = sample_differs(ta, tb, dtype, params, integrator, n_steps)
     worst = {}
-    for k in ta:
-        if k in METRIC_SKIP or k in params or ta[k].dtype.kind not in "fi":
-            continue
-        bad = ~_close(ta[k], tb[k], rtol, ATOL[dtype]) & ok
-        if bad.any():
-            a, b = ta[k][bad].astype(float), tb[k][bad].astype(float)
-            worst[k] = {"n": int(bad.sum()), "max_rel": float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-300)))}
+    for k, bad in per_metric.items():
+        a, b = ta[k][bad].astype(float), tb[k][bad].astype(float)
+        worst[k] = {"n": int(bad.sum()), "max_rel": float(np.max(np.abs(a - b) / np.maximum(np.abs(a), 1e-300)))}
     out["metrics_differ"] = worst
+    out["samples_differ"] = int(differs.sum())
+    if sensitive is not None:
+        out["rounding_sensitive"] = int(sensitive.sum())
+        out["differ_sensitive"] = int((differs & sensitive).sum())
+    out["unexplained"] = int((differs & ~(sensitive if sensitive is not None else False)).sum())
     out["bitwise"] = all(np.array_equal(ta[k], tb[k], equal_nan=True) for k in ta)
     return out
 
@@ -254,7 +328,7 @@ def trace_vs_table(table, traces, dtype, n_steps, dt):
     return out
 
 
-def run_settings(configs, settings, n, t_final, dt, n_traced, work, parallel=True):
+def run_settings(configs, settings, n, t_final, dt, n_traced, work, parallel=True, perturb=()):
     """One fresh worker process per setting (run side by side: compilation is mostly one core
     each); returns {setting: (out_dir, info)}."""
     procs = {}
@@ -265,7 +339,8 @@ def run_settings(configs, settings, n, t_final, dt, n_traced, work, parallel=Tru
         env.update(env_over)
         env.setdefault("JAX_PLATFORMS", "cpu")
         env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
-        args = json.dumps(dict(configs=configs, n=n, t_final=t_final, dt=dt, n_traced=n_traced, out_dir=d))
+        args = json.dumps(dict(configs=configs, n=n, t_final=t_final, dt=dt, n_traced=n_traced, out_dir=d,
+                               perturb=list(perturb)))
         log = open(os.path.join(d, "worker.log"), "w")
         procs[name] = (d, log, subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker", args], env=env,
                                                 text=True, stdout=log, stderr=subprocess.STDOUT))
@@ -315,12 +390,35 @@ def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work
                 "repeat_differs": ci["repeat_differs"],
                 "trace_vs_table": trace_vs_table(tabs[s], tr, c["dtype"], n_steps, dt),
             }
-        for a, b in itertools.combinations(names, 2):
-            row["pairs"][f"{a} vs {b}"] = compare_tables(tabs[a], tabs[b], c["dtype"], params, c["integrator"], n_steps)
-        row["ok"] = row_ok(row)
+        row["_tables"] = tabs
         rows.append(row)
-    return {"n": n, "t_final": t_final, "dt": dt, "settings": settings, "rows": rows,
-            "all_ok": all(r["ok"] for r in rows)}
+    pair_args = lambda c: (c["dtype"], params, c["integrator"], n_steps)  # noqa: E731
+    for c, row in zip(configs, rows):
+        for a, b in itertools.combinations(names, 2):
+            row["pairs"][f"{a} vs {b}"] = compare_tables(row["_tables"][a], row["_tables"][b], *pair_args(c))
+    # the rounding envelope of the configurations where settings disagree (under the first setting)
+    need = [c for c, row in zip(configs, rows) if any(p["unexplained"] for p in row["pairs"].values())]
+    if need:
+        first = names[0]
+        env_run = run_settings(need, {first: settings[first]}, n, t_final, dt, n_traced,
+                               os.path.join(work, "envelope"), perturb=PERTURB_SEEDS)
+        d_env = env_run[first][0]
+        for c in need:
+            row = rows[configs.index(c)]
+            base = row["_tables"][first]
+            sensitive = np.zeros(len(base["status"]), bool)
+            for seed in PERTURB_SEEDS:
+                with np.load(os.path.join(d_env, f"{name_of(c)}.p{seed}.table.npz")) as z:
+                    sensitive |= sample_differs(base, {k: z[k] for k in z.files}, *pair_args(c))[0]
+            row["rounding_sensitive"] = np.nonzero(sensitive)[0].tolist()
+            for a, b in itertools.combinations(names, 2):
+                row["pairs"][f"{a} vs {b}"] = compare_tables(row["_tables"][a], row["_tables"][b], *pair_args(c),
+                                                             sensitive=sensitive)
+    for row in rows:
+        del row["_tables"]
+        row["ok"] = row_ok(row)
+    return {"n": n, "t_final": t_final, "dt": dt, "settings": settings, "perturb_ulps": PERTURB_ULPS,
+            "perturb_seeds": list(PERTURB_SEEDS), "rows": rows, "all_ok": all(r["ok"] for r in rows)}
 
 
 def row_ok(row):
@@ -328,10 +426,7 @@ def row_ok(row):
         tv = s["trace_vs_table"]
         if s["repeat_differs"] or tv["status"] or tv["fail_step"] or tv["metrics"] or tv["not_bitwise"]:
             return False
-    for p in row["pairs"].values():
-        if p["status_differs"] or p["fail_step_beyond"] or p["metrics_differ"]:
-            return False
-    return True
+    return not any(p["unexplained"] for p in row["pairs"].values())
 
 
 def print_report(rep):
@@ -346,7 +441,10 @@ def print_report(rep):
         def fmt(p):
             m = "; ".join(f"{k} {v['n']} (rel {v['max_rel']:.1e})" for k, v in p["metrics_differ"].items())
             same = " (bitwise)" if p.get("bitwise") else ""
-            return f"{p['status_differs']}, {p['fail_step_differs']} (max shift {p['fail_step_max_shift']}), {m or 0}{same}"
+            env = (f"; rounding-sensitive {p['rounding_sensitive']}, of them differ {p['differ_sensitive']}"
+                   if "rounding_sensitive" in p else "")
+            return (f"{p['status_differs']}, {p['fail_step_differs']} (max shift {p['fail_step_max_shift']}), "
+                    f"{m or 0}{same}{env}; unexplained {p['unexplained']}")
 
         pairs = " | ".join(fmt(p) for p in r["pairs"].values())
         rep_d = ", ".join(f"{s}: {'bitwise' if not v['repeat_differs'] else 'DIFFERS ' + ','.join(v['repeat_differs'])}"
@@ -355,7 +453,12 @@ def print_report(rep):
                        f"{sum(v['trace_vs_table']['metrics'].values())}/{v['trace_vs_table']['not_bitwise']} of "
                        f"{v['trace_vs_table']['n_traced']}" for s, v in r["settings"].items())
         print(f"| {r['config']} | {'/'.join(map(str, st))} | {pairs} | {rep_d} | {tv} |")
-    print(f"\nall configurations agree: {rep['all_ok']}")
+    n_env = sum("rounding_sensitive" in r for r in rep["rows"])
+    n_sens = sum(len(r.get("rounding_sensitive", ())) for r in rep["rows"])
+    print(f"\n{sum(r['ok'] for r in rep['rows'])}/{len(rep['rows'])} configurations pass; {n_env} needed the "
+          f"rounding envelope ({n_sens} rounding-sensitive samples of {rep['n'] * n_env}, inputs perturbed by "
+          f"{rep['perturb_ulps']} ulps, {len(rep['perturb_seeds'])} sign patterns)")
+    print(f"all configurations agree: {rep['all_ok']}")
 
 
 def main(argv=None):
@@ -371,7 +474,7 @@ def main(argv=None):
     ns = ap.parse_args(argv)
     if ns.worker:
         a = json.loads(ns.worker)
-        worker(a["configs"], a["n"], a["t_final"], a["dt"], a["n_traced"], a["out_dir"])
+        worker(a["configs"], a["n"], a["t_final"], a["dt"], a["n_traced"], a["out_dir"], a.get("perturb", ()))
         return 0
     configs = covering_matrix() if ns.ci else full_matrix()
     if ns.only:

@@ -206,3 +206,43 @@ def test_accuracy_check_vouches_for_the_table():
     tc2 = accuracy.check_accuracy(b, 5e-3, t_final=2.0, model="ideal_attitude", subsample=6, table=bad)["table_check"]
     assert tc2["per_metric"]["max_e1"]["max_rel"] > 0.09 and tc2["per_metric"]["max_e1"]["index"] == i
     assert tc2["status_disagrees"] == [j]
+
+
+def test_differential_envelope_excuses_only_rounding_sensitive_samples():
+    """The harness's rule, on synthetic tables: a difference between settings fails unless the
+    sample also moves under a rounding-level perturbation of its inputs (the envelope)."""
+    d = _load_differential()
+    n = 6
+    base = {"status": np.zeros(n, np.int8), "fail_step": np.full(n, -1, np.int32),
+            "rms_e1": np.linspace(1.0, 2.0, n).astype(np.float32)}
+    other = {k: v.copy() for k, v in base.items()}
+    other["rms_e1"][1] *= 1.01          # a metric beyond RTOL
+    other["status"][3] = 1              # a status flip
+    other["fail_step"][3] = 40
+    other["rms_e1"][5] *= 1 + 1e-6      # rounding: within RTOL
+    pert = {k: v.copy() for k, v in base.items()}
+    pert["rms_e1"][3] *= 1.2            # sample 3 moves under the perturbation: sensitive
+    args = ("float32", set(), "rk4", 200)
+    sens = d.sample_differs(base, pert, *args)[0]
+    assert sens.tolist() == [False, False, False, True, False, False]
+    c = d.compare_tables(base, other, *args, sensitive=sens)
+    assert (c["samples_differ"], c["differ_sensitive"], c["unexplained"]) == (2, 1, 1)  # sample 1 is not excused
+    assert not d.row_ok({"settings": {}, "pairs": {"a vs b": c}})
+    other["rms_e1"][1] = base["rms_e1"][1]
+    c = d.compare_tables(base, other, *args, sensitive=sens)
+    assert c["unexplained"] == 0 and d.row_ok({"settings": {}, "pairs": {"a vs b": c}})
+    # dopri5 rows agree to the solver's tolerance, not to rounding
+    assert d.compare_tables(base, other, "float32", set(), "dopri5", 200)["metrics_differ"] == {}
+
+
+def test_differential_perturbation_is_rounding_level():
+    d = _load_differential()
+    b = d.batch_for({"model": "intermediary", "disturbance": "noise"}, 32)
+    pb = d.perturbed(b, 1)
+    eps = np.finfo(np.float32).eps
+    for k in ("kappa1", "K", "p0", "m"):
+        x, y = np.asarray(getattr(b, k), np.float64), np.asarray(getattr(pb, k), np.float64)
+        rel = np.abs(y - x) / np.abs(x)
+        assert 0 < rel.max() <= (d.PERTURB_ULPS + 1) * eps, k
+    for k in d.NOT_PERTURBED:
+        assert np.array_equal(np.asarray(getattr(b, k)), np.asarray(getattr(pb, k))), k

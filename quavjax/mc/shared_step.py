@@ -55,7 +55,9 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
     metric columns, status, fail_step) plus n_accepted / n_rejected, the block's step counts.
 
     every / record: if set, also return record(sig, y) at grid indices 0, every, 2 every, ...
-    (decimated traces), a pytree with leading axes (B, n_steps // every + 1).
+    (decimated traces), a pytree with leading axes (B, n_steps // every + 1). The loop only stores
+    the grid states (which it computes anyway); the records are computed from them after it, so
+    the loop is the table pass's loop but for one buffer write (XLA fuses, and rounds, it alike).
     """
     dtype = jnp.result_type(params.kappa1)
     t_final = n_steps * dt
@@ -91,8 +93,7 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
     n_rec = None if every is None else n_steps // every + 1
     rec0 = None
     if every is not None:
-        one = jax.tree.map(lambda a: a[0], jax.vmap(record)(sig0, y0))
-        rec0 = jax.tree.map(lambda a: jnp.zeros((B, n_rec) + a.shape, a.dtype), one)
+        rec0 = jax.tree.map(lambda a: jnp.zeros((a.shape[0], n_rec) + a.shape[1:], a.dtype), y0)
 
     def emit(j, t_j, y_j, mc, status, fstep, rec):
         """Signals at grid point j for the live samples: metrics, health, trace record."""
@@ -104,14 +105,13 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
         status = jnp.where(bad, STATUS_NONFINITE, status)
         fstep = jnp.where(bad, j, fstep)
         if rec is not None:
-            r = jax.vmap(record)(sig, y_j)
             slot = j // every
             take = (j % every == 0) & live & good
             rec = jax.tree.map(
                 lambda buf, v: jnp.where(
                     take.reshape((B,) + (1,) * (buf.ndim - 1)),
                     jax.lax.dynamic_update_slice_in_dim(buf, v[:, None], slot, axis=1), buf),
-                rec, r)
+                rec, y_j)
         return mc, status, fstep, rec
 
     zero_i = jnp.zeros((B,), jnp.int32)
@@ -192,4 +192,11 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
     out["fail_step"] = fstep
     out["n_accepted"] = jnp.broadcast_to(n_acc, (B,))
     out["n_rejected"] = jnp.broadcast_to(n_rej, (B,))
-    return (out, rec) if every is not None else out
+    if every is None:
+        return out
+    t_rec = (jnp.arange(n_rec) * every).astype(dtype) * dt
+
+    def records(p, ys):  # one sample's stored grid states -> its records
+        return jax.vmap(lambda t, y: record(rate_one(p, t, y)[0], y))(t_rec, ys)
+
+    return out, jax.vmap(records)(params, rec)
