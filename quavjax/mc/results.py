@@ -15,6 +15,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
+import secrets
+import socket
+import zipfile
+from collections.abc import Mapping
 from typing import Any, Optional
 
 import numpy as np
@@ -43,22 +48,135 @@ def param_columns(host: dict, dtype) -> dict[str, np.ndarray]:
     return cols
 
 
-def _atomic_save_npz(path, arrays: dict):
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+_HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:32] or "host"
+_TMP_RE = re.compile(r"\.tmp-(?:(?P<host>[A-Za-z0-9]+)-)?(?P<pid>[0-9]+)(?:-(?P<token>[0-9a-f]+))?$")
+
+
+def _tmp_name(path) -> str:
+    """A temp name beside path that is this writer's alone: host, pid and a random token (two
+    writers, threads or processes, never share one, and nobody but its writer removes it while
+    its pid is alive: see store.remove_stale_temps)."""
+    return f"{path}.tmp-{_HOST}-{os.getpid()}-{secrets.token_hex(6)}"
+
+
+def _atomic_write(path, write, mode="wb"):
+    """write(fh) into this writer's own temp file, fsync, os.replace onto path (atomic: a reader
+    sees the old file or the new one, never a partial one); the temp file is removed on error."""
+    tmp = _tmp_name(path)
+    try:
+        with open(tmp, mode) as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _atomic_save_npz(path, arrays):
+    """arrays: a dict of arrays (np.savez), or a TraceParts (streamed part by part, so the
+    memory held is one part of one column)."""
+    if isinstance(arrays, TraceParts):
+        _atomic_write(path, arrays._write_npz)
+    else:
+        _atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
 def _atomic_write_text(path, text: str):
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    _atomic_write(path, lambda fh: fh.write(text), mode="w")
+
+
+class TraceParts(Mapping):
+    """Traces kept on disk as part files of consecutive rows (written by simulate_batch with an
+    out_dir, at most one chunk's worth of traces each) and read on access: ``tr[k]`` of a
+    per-sample signal reads column k from every part (only that column is held); the small
+    columns (t, sample_index, selected_by, status, fail_step, reproduces_table) are in memory.
+    ``iter_parts()`` yields one part at a time (bounded memory). Each part file carries the run
+    key and the trace key it was written for; a part of another run or selection is refused."""
+
+    def __init__(self, small: dict, paths: list, specs: dict, *, run_key: str, trace_key: str):
+        self.small = dict(small)
+        self.paths = [os.path.abspath(p) for p in paths]
+        self.specs = {k: (tuple(int(d) for d in shape), np.dtype(dt)) for k, (shape, dt) in specs.items()}
+        self.run_key, self.trace_key = run_key, trace_key
+
+    def _open(self, path):
+        z = np.load(path, allow_pickle=False)
+        keys = {k: str(z[k]) if k in z.files else None for k in ("_run_key", "_trace_key")}
+        if keys != {"_run_key": self.run_key, "_trace_key": self.trace_key}:
+            z.close()
+            raise ValueError(f"trace part {path!r} belongs to another run or trace selection (its run key "
+                             f"{keys['_run_key']}, trace key {keys['_trace_key']}; expected {self.run_key}, "
+                             f"{self.trace_key})")
+        return z
+
+    def iter_column(self, k):
+        for p in self.paths:
+            with self._open(p) as z:
+                yield z[k]
+
+    def iter_parts(self):
+        """One dict of per-sample signals per part file, in row order."""
+        for p in self.paths:
+            with self._open(p) as z:
+                yield {k: z[k] for k in self.specs}
+
+    def __getitem__(self, k):
+        if k in self.small:
+            return self.small[k]
+        if k not in self.specs:
+            raise KeyError(k)
+        shape, dt = self.specs[k]
+        out = np.empty(shape, dt)
+        r = 0
+        for a in self.iter_column(k):
+            out[r:r + len(a)] = a
+            r += len(a)
+        assert r == shape[0], (k, r, shape)
+        return out
+
+    def __iter__(self):
+        yield from self.small
+        yield from self.specs
+
+    def __len__(self):
+        return len(self.small) + len(self.specs)
+
+    def __repr__(self):
+        return f"TraceParts({len(self.small.get('sample_index', ()))} traces in {len(self.paths)} part file(s))"
+
+    def index(self, base_dir) -> dict:
+        """The JSON index load_results reads (part paths relative to base_dir)."""
+        return {"format": "quavjax-trace-parts-1", "run_key": self.run_key, "trace_key": self.trace_key,
+                "parts": [os.path.relpath(p, base_dir) for p in self.paths],
+                "specs": {k: [list(s), d.str] for k, (s, d) in self.specs.items()}}
+
+    def _write_npz(self, fh):
+        """The same .npz np.savez writes, streamed: one part of one column in memory at a time."""
+        from numpy.lib import format as npf
+
+        with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+            for k in self:
+                with zf.open(k + ".npy", "w", force_zip64=True) as f:
+                    if k in self.small:
+                        npf.write_array(f, np.asanyarray(self.small[k]), allow_pickle=False)
+                        continue
+                    shape, dt = self.specs[k]
+                    npf.write_array_header_1_0(f, {"descr": npf.dtype_to_descr(dt), "fortran_order": False,
+                                                   "shape": shape})
+                    for a in self.iter_column(k):
+                        f.write(np.ascontiguousarray(a, dtype=dt).tobytes())
+
+
+def _remove(path):
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
 
 
 def _stem(path: str) -> str:
@@ -114,8 +232,16 @@ class Results:
         stem = _stem(path)
         os.makedirs(os.path.dirname(os.path.abspath(stem)), exist_ok=True)
         _atomic_save_npz(stem + ".npz", self.table)
-        if self.traces is not None:
-            _atomic_save_npz(stem + ".traces.npz", self.traces)
+        base = os.path.dirname(os.path.abspath(stem))
+        index, npz = stem + ".traces.json", stem + ".traces.npz"
+        if isinstance(self.traces, TraceParts) and all(os.path.dirname(q) == base for q in self.traces.paths):
+            # the parts already lie beside the table (simulate_batch's out_dir): an index, no copy
+            _atomic_write_text(index, json.dumps({**self.traces.index(base), "small": {
+                k: [np.asarray(v).tolist(), np.asarray(v).dtype.str] for k, v in self.traces.small.items()}}, indent=1))
+            _remove(npz)
+        elif self.traces is not None:
+            _atomic_save_npz(npz, self.traces)  # a TraceParts is streamed part by part
+            _remove(index)
         _atomic_write_text(stem + ".json", json.dumps(self.metadata, indent=1, sort_keys=True, default=repr))
         return stem + ".npz"
 
@@ -126,10 +252,7 @@ class Results:
         rec = np.empty(self.n, dtype=[(k, np.asarray(v).dtype) for k, v in self.table.items()])
         for k, v in self.table.items():
             rec[k] = v
-        tmp = f"{path}.tmp-{os.getpid()}"
-        with open(tmp, "wb") as fh:
-            np.save(fh, rec)
-        os.replace(tmp, path)
+        _atomic_write(path, lambda fh: np.save(fh, rec))
         return path
 
     def to_pandas(self):
@@ -146,7 +269,15 @@ def load_results(path: str) -> Results:
     with np.load(stem + ".npz", allow_pickle=False) as z:
         table = {k: z[k] for k in z.files}
     traces = None
-    if os.path.exists(stem + ".traces.npz"):
+    if os.path.exists(stem + ".traces.json"):  # trace part files beside the table, read on access
+        with open(stem + ".traces.json") as fh:
+            ix = json.load(fh)
+        base = os.path.dirname(os.path.abspath(stem))
+        specs = {k: (s, np.dtype(d)) for k, (s, d) in ix["specs"].items()}
+        small = {k: np.asarray(v, dtype=d) for k, (v, d) in ix["small"].items()}
+        traces = TraceParts(small, [os.path.join(base, q) for q in ix["parts"]], specs,
+                            run_key=ix["run_key"], trace_key=ix["trace_key"])
+    elif os.path.exists(stem + ".traces.npz"):
         with np.load(stem + ".traces.npz", allow_pickle=False) as z:
             traces = {k: z[k] for k in z.files}
     meta = {}
