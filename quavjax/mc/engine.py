@@ -49,7 +49,7 @@ from . import shared_step, store
 from .. import disturbance as dist_mod
 from .metrics import Ctx
 from .progress import Progress
-from .results import Results, param_columns
+from .results import Results, TraceParts, param_columns
 
 STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE, STATUS_UNFINISHED = 0, 1, 2, 3
 STATUS_NAMES = {0: "ok", 1: "diverged", 2: "non-finite", 3: "unfinished"}
@@ -420,9 +420,19 @@ def simulate_batch(
       term, L2.
     worst_traces, worst_by: also keep the traces of the k worst samples (failed ones first,
       then the largest ``worst_by``), re-run the same way.
+      Trace memory: the M traced samples are re-run in parts of at most C = chunk size traces
+      (consecutive rows, each table block re-run once per part), so the re-run holds one part
+      (C x T records of ~14 values, T = n_steps / trace_every + 1: about 0.2 MB per trace at
+      T = 2001 in float64) plus one block's records; without out_dir the M returned traces are
+      in memory too; with out_dir each part is written to out_dir/traces_*.npz and dropped, and
+      ``Results.traces`` is a ``TraceParts`` that reads them on access (``tr[k]`` holds column
+      k of all M traces, ``tr.iter_parts()`` one part at a time). Parts are bitwise the
+      one-part run's; a rerun loads them instead of re-running.
     extras: an optional pytree with the sample axis on every leaf, passed to metrics as ctx.extras.
-    out_dir: stream each finished chunk atomically to out_dir/chunk_*.npz; a rerun with the same
-      inputs resumes (finished chunks are loaded, not recomputed).
+    out_dir: stream each finished chunk atomically to out_dir/chunk_*.npz (each with the run
+      key); a rerun with the same inputs resumes (finished chunks are loaded, not recomputed);
+      a chunk of another run is refused (ValueError), one without a key recomputed. Two
+      processes may compute the same run into one out_dir (quavjax/mc/store.py).
     progress: a progress line over chunks on stderr (samples/s, sample-steps/s, ETA).
     devices: None (all local devices), an int (the first n) or a list of devices; each chunk is
       split into one contiguous share per device, all run by the same single-device program.
@@ -553,6 +563,10 @@ def simulate_batch(
         missing = [k for k in names if k not in cols]
         if missing:
             raise ValueError(f"out_dir chunk {i} lacks columns {missing}; delete {out_dir!r} to start over")
+        rows = cols.get("sample_index")
+        if rows is not None and not np.array_equal(rows, np.arange(i * chunk, min((i + 1) * chunk, n))):
+            raise ValueError(f"out_dir file {st.path(i)!r} holds the rows of another chunk (sample_index "
+                             f"{int(rows[0]) if rows.size else '-'}..); delete it to recompute it")
         put({k: cols[k] for k in names}, i * chunk, min((i + 1) * chunk, n))
 
     t_first = None
@@ -599,7 +613,7 @@ def simulate_batch(
     all_idx = np.concatenate([trace_idx, worst_idx]).astype(np.int64)
     if len(all_idx):
         traces = _collect_traces(all_idx, len(trace_idx), lambda rows: rows_inputs(rows, devs[0]), chunk, block, n,
-                                 table, static=local_static, every=every, dev_args=dev_args[0])
+                                 table, static=local_static, every=every, dev_args=dev_args[0], st=st)
 
     steady = (computed_samples * n_steps / (t_end - t_after_first)) if computed_samples and t_end > t_after_first else None
     metadata = {
@@ -681,14 +695,15 @@ def _worst_indices(table, by, k) -> np.ndarray:
     return order[: min(k, n)].astype(np.int64)
 
 
-def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, static, every, dev_args):
-    """Traces of the samples idx, re-run by the table pass's own block function on the table
-    pass's block layout (the block of ``block`` rows holding each sample, padded as its chunk
-    was), so statuses, fail steps and metrics agree with the table bit for bit; checked here."""
+def _trace_part(idx, rows_inputs, chunk, block, n, table, *, static, every, dev_args):
+    """Traces of the samples idx (one part), re-run by the table pass's own block function on the
+    table pass's block layout (the block of ``block`` rows holding each sample, padded as its
+    chunk was; each block once), so statuses, fail steps and metrics agree with the table bit
+    for bit (checked: reproduces_table). Held: the part's traces and one block's records."""
     m = len(idx)
     n_rec = static["n_steps"] // every + 1
     recs, status, fstep = None, np.zeros(m, np.int8), np.zeros(m, np.int32)
-    mismatch = []
+    same = np.ones(m, bool)
     by_block: dict[tuple[int, int], list[int]] = {}
     for j, s in enumerate(idx):
         by_block.setdefault((int(s) // chunk, (int(s) % chunk) // block), []).append(j)
@@ -707,22 +722,70 @@ def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, stati
             status[j], fstep[j] = out["status"][r], out["fail_step"][r]
             for k, v in out.items():
                 if k in table and not np.array_equal(np.asarray(table[k][idx[j]]), v[r], equal_nan=True):
-                    mismatch.append((int(idx[j]), k))
-    if mismatch:
-        warnings.warn(f"simulate_batch: the trace re-run of {len({s for s, _ in mismatch})} sample(s) did not "
-                      f"reproduce the table bit for bit (first: sample {mismatch[0][0]}, {mismatch[0][1]}); this "
-                      "process's XLA settings give non-repeatable results", RuntimeWarning, stacklevel=3)
+                    same[j] = False
+        del out, rec
     ks = np.arange(n_rec) * every
     after = (status[:, None] != 0) & (ks[None, :] >= fstep[:, None])  # frozen after a failure: NaN
     for k, v in recs.items():
         mask = after.reshape(after.shape + (1,) * (v.ndim - 2))
         recs[k] = np.where(mask, np.nan, v).astype(v.dtype)
-    out = {"t": (ks * static["dt"]).astype(np.float64), "sample_index": idx,
-           "selected_by": np.array(["chosen"] * n_chosen + ["worst"] * (m - n_chosen)),
-           "status": status, "fail_step": fstep, "reproduces_table": np.array(
-               [not any(s == int(x) for s, _ in mismatch) for x in idx])}
-    out.update(recs)
-    return out
+    return {"status": status, "fail_step": fstep, "reproduces_table": same, **recs}
+
+
+_PART_SMALL = ("status", "fail_step", "reproduces_table")
+
+
+def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, static, every, dev_args, st=None):
+    """Traces of the samples idx (chosen, then worst), in parts of at most ``chunk`` traces
+    (consecutive rows of idx): each part is re-run (_trace_part) and copied into the returned
+    arrays, or, with a store st (out_dir), written to its own part file and dropped, the result
+    then reading them on access (results.TraceParts). Memory held by the re-run: one part (at
+    most chunk traces) and one block's records; without out_dir, plus the returned traces.
+    Parts already in st for this run and selection are loaded, not re-run (resume)."""
+    m = len(idx)
+    n_rec = static["n_steps"] // every + 1
+    ks = np.arange(n_rec) * every
+    small = {"t": (ks * static["dt"]).astype(np.float64), "sample_index": idx,
+             "selected_by": np.array(["chosen"] * n_chosen + ["worst"] * (m - n_chosen)),
+             "status": np.zeros(m, np.int8), "fail_step": np.zeros(m, np.int32),
+             "reproduces_table": np.ones(m, bool)}
+    trace_key = None
+    if st is not None:
+        h = hashlib.sha256(f"{st.key} every={every} n_chosen={n_chosen}".encode())
+        h.update(np.ascontiguousarray(idx, dtype=np.int64).tobytes())
+        trace_key = h.hexdigest()
+    big, specs, paths = None, {}, []
+    for c, j0 in enumerate(range(0, m, chunk)):
+        j1 = min(j0 + chunk, m)
+        part = None if st is None else st.load_trace_part(trace_key, c)
+        if part is None or any(k not in part or len(part[k]) != j1 - j0 for k in _PART_SMALL):
+            part = _trace_part(idx[j0:j1], rows_inputs, chunk, block, n, table, static=static, every=every,
+                               dev_args=dev_args)
+            if st is not None:
+                st.write_trace_part(trace_key, c, part)
+        if st is not None:
+            paths.append(st.trace_path(trace_key, c))
+        for k in _PART_SMALL:
+            small[k][j0:j1] = part[k]
+        for k, v in part.items():
+            if k in _PART_SMALL:
+                continue
+            specs[k] = ((m,) + v.shape[1:], v.dtype)
+            if st is None:
+                if big is None:
+                    big = {}
+                if k not in big:
+                    big[k] = np.empty((m,) + v.shape[1:], v.dtype)
+                big[k][j0:j1] = v
+        del part
+    bad = np.flatnonzero(~small["reproduces_table"])
+    if bad.size:
+        warnings.warn(f"simulate_batch: the trace re-run of {len(set(idx[bad].tolist()))} sample(s) did not "
+                      f"reproduce the table bit for bit (first: sample {int(idx[bad[0]])}); this "
+                      "process's XLA settings give non-repeatable results", RuntimeWarning, stacklevel=3)
+    if st is not None:
+        return TraceParts(small, paths, specs, run_key=st.key, trace_key=trace_key)
+    return {**small, **(big or {})}
 
 
 def run(spec, n: Optional[int], seed: int, *, base: Optional[Params] = None, **kw) -> Results:

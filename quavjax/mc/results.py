@@ -5,7 +5,9 @@ Files of ``results.to_npz("run.npz")``:
                    ``pandas.DataFrame(dict(np.load("run.npz")))`` is the table (pandas reads an
                    NpzFile without dict() as a list of names);
   run.json         metadata: config, seed and spec (under "meta"), versions, git revision, timing;
-  run.traces.npz   the decimated traces, if any were saved.
+  run.traces.npz   the decimated traces, if any were saved, or
+  run.traces.json  an index of the trace part files beside it (simulate_batch's out_dir: the
+                   traces stay in out_dir/traces_*.npz, read on access; results.TraceParts).
 ``results.to_npy("run.npy")`` writes the table as one structured array instead, for which
 ``pandas.DataFrame(np.load("run.npy"))`` is the one-liner.
 """
@@ -187,7 +189,8 @@ def _stem(path: str) -> str:
 class Results:
     """table: column name -> (N,) NumPy array (parameters, sample_index, metrics, status,
     fail_step, fail_time). traces: dict of arrays (t (T,), sample_index (M,), selected_by (M,),
-    status, fail_step, and per-signal (M, T) or (M, T, 3)) or None. metadata: JSON-able dict."""
+    status, fail_step, and per-signal (M, T) or (M, T, 3)), a TraceParts (the same keys, read
+    from part files on access), or None. metadata: JSON-able dict."""
 
     table: dict
     traces: Optional[dict]

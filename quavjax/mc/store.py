@@ -182,13 +182,12 @@ class ChunkStore:
         return out
 
     def load_finished(self) -> dict[int, dict[str, np.ndarray]]:
-        """Every finished chunk's columns (without sample_index); a foreign chunk raises."""
+        """Every finished chunk's columns (sample_index included); a foreign chunk raises."""
         self._keyless = []
         out = {}
         for i in range(self.n_chunks):
             cols = self.load(i)
             if cols is not None:
-                cols.pop("sample_index", None)
                 out[i] = cols
         if self._keyless:
             warnings.warn(f"out_dir {self.dir!r}: {len(self._keyless)} chunk file(s) without a run key (written by an "
