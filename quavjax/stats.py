@@ -1,22 +1,37 @@
 """Statistics for Monte Carlo rates: exact binomial (Clopper-Pearson) intervals, the sample
-size a target rate needs, rates of boolean masks, percentiles with their sample counts.
+size a target rate needs, rates of boolean masks, percentiles with their sample counts, the
+standard normal quantile.
 
-NumPy only (no SciPy at run time). The regularised incomplete beta function is evaluated with
-the Lentz continued fraction (as in Numerical Recipes, betacf) and inverted by bisection, which
-is monotone and cannot fail to converge.
+NumPy only (no SciPy at run time), host code (nothing here is traced by jit). The regularised
+incomplete beta function is evaluated with the Lentz continued fraction (as in Numerical
+Recipes, betacf) and inverted by bisection, which is monotone and cannot fail to converge.
+
+Which interval is which: ``clopper_pearson(..., alternative="two-sided")`` is the exact central
+interval (coverage >= level for every true rate and n). The default ``alternative="auto"``
+reports the one-sided upper bound at k = 0 and the one-sided lower bound at k = n, the
+two-sided interval otherwise. Because the side is chosen from the data, the pair (lo, hi) of
+"auto" is NOT an exact two-sided procedure: its worst-case coverage is below level (0.9251 at
+n = 50 for level 0.95, the worst n <= 300; in general >= 1 - 1.5 (1 - level) once the two-sided upper bound at
+k = 1 is below 1/2, n >= 9 at 95 %, and >= 1 - 2 (1 - level) always). Each end alone is exact:
+hi is a valid one-sided level upper bound and lo a valid one-sided level lower bound for every
+k. ``rate_with_ci`` says which interval it returned ("interval") and what it guarantees
+("coverage", "upper_level", "lower_level").
 """
 
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 
 __all__ = [
+    "ndtri",
     "betainc",
     "beta_quantile",
     "binom_cdf",
     "clopper_pearson",
+    "interval_guarantee",
     "samples_needed",
     "rate_with_ci",
     "percentiles",
@@ -24,11 +39,61 @@ __all__ = [
 ]
 
 
+_ALTERNATIVES = ("auto", "two-sided", "less", "greater")
+
+
 def _check_level(level, name="level"):
     level = float(level)
     if not (0.0 < level < 1.0):
         raise ValueError(f"{name} must lie in (0, 1), got {level}")
     return level
+
+
+# Acklam's rational approximation of the standard normal quantile (relative error < 1.2e-9).
+_A = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02,
+      -3.066479806614716e01, 2.506628277459239e00)
+_B = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01,
+      -1.328068155288572e01)
+_C = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00,
+      4.374664141464968e00, 2.938163982698783e00)
+_D = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
+_P_LOW = 0.02425
+
+
+def _ndtri_tail(pp):
+    """Acklam's tail formula for pp in (0, _P_LOW]: the (negative) quantile of pp."""
+    q = np.sqrt(-2.0 * np.log(pp))
+    return (((((_C[0] * q + _C[1]) * q + _C[2]) * q + _C[3]) * q + _C[4]) * q + _C[5]) / (
+        (((_D[0] * q + _D[1]) * q + _D[2]) * q + _D[3]) * q + 1.0
+    )
+
+
+def ndtri(p):
+    """Standard normal quantile Phi^{-1}(p), elementwise, float64 (NumPy, host code).
+
+    p = 0 gives -inf and p = 1 gives +inf exactly; p outside [0, 1] and NaN give NaN. Inside
+    (0, 1), Acklam's rational approximation: relative error below 1.2e-9 for 2.2e-308 <= p
+    <= 1 - 2^-53 (2.2e-308 is the smallest normal float64), below 2e-9 for subnormal p down to
+    5e-324 (measured against scipy.special.ndtri; checked in tests/test_stats.py). The upper
+    tail uses 1 - p, which is exact in float64 for p >= 1/2, and the symmetry
+    Phi^{-1}(p) = -Phi^{-1}(1 - p). Returns an array of p's shape (a 0-d input gives a NumPy
+    scalar).
+    """
+    p = np.asarray(p, dtype=np.float64)
+    x = np.full(p.shape, np.nan)
+    mid = (p > _P_LOW) & (p < 1.0 - _P_LOW)
+    low = (p > 0.0) & (p <= _P_LOW)
+    high = (p >= 1.0 - _P_LOW) & (p < 1.0)
+    q = p[mid] - 0.5
+    r = q * q
+    x[mid] = ((((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r + _A[5]) * q) / (
+        ((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r + _B[4]) * r + 1.0
+    )
+    x[low] = _ndtri_tail(p[low])
+    x[high] = -_ndtri_tail(1.0 - p[high])
+    x[p == 0.0] = -np.inf
+    x[p == 1.0] = np.inf
+    return x[()]
 
 
 def _betacf(a: float, b: float, x: float) -> float:
@@ -182,12 +247,21 @@ def clopper_pearson(k, n, level: float = 0.95, *, alternative: str = "auto"):
       "greater":   one-sided lower bound, (lo, 1).
       "auto" (default): two-sided, except k == 0 gives the one-sided upper bound
                    1 - (1-level)^(1/n) (about 3/n at 95 %, "rule of three") and k == n the
-                   one-sided lower bound (1-level)^(1/n): with no events the lower end is 0
-                   exactly, so all of alpha goes to the side that is informative.
+                   one-sided lower bound (1-level)^(1/n).
+
+    Coverage. "two-sided", "less" and "greater" are exact procedures: for every true rate p
+    and every n the interval contains p with probability >= level. "auto" is not: the side is
+    chosen from the data (k), so (lo, hi) as a two-sided interval covers p with probability
+    below level for some p (at level 0.95: 0.9266 at n = 10, 0.9251 at n = 50, the worst n <= 300; the
+    guarantee is 1 - 1.5 (1 - level) when the two-sided upper bound at k = 1 is below 1/2, which
+    holds from n = 9 at 95 %, and 1 - 2 (1 - level) for every n; see interval_guarantee). What
+    "auto" does guarantee is each end alone: hi is a one-sided level upper bound (hi >= the
+    "less" bound for every k) and lo a one-sided level lower bound. Report an "auto" result as
+    "upper bound hi" (or "lower bound lo"), not as a level two-sided CI; use "two-sided" for that.
     """
     k, n = _check_kn(k, n)
     level = _check_level(level)
-    if alternative not in ("auto", "two-sided", "less", "greater"):
+    if alternative not in _ALTERNATIVES:
         raise ValueError(
             f"alternative must be 'auto', 'two-sided', 'less' or 'greater', got {alternative!r}"
         )
@@ -216,32 +290,107 @@ def clopper_pearson(k, n, level: float = 0.95, *, alternative: str = "auto"):
     return float(lo), float(hi)
 
 
+def interval_guarantee(n, level: float = 0.95, alternative: str = "auto") -> dict:
+    """What a clopper_pearson(k, n, level, alternative=...) procedure guarantees, for any true
+    rate p: dict(coverage, upper_level, lower_level).
+
+    coverage:    a lower bound on P(lo <= p <= hi), the pair as an interval;
+    upper_level: a lower bound on P(p <= hi), hi alone as a one-sided upper bound;
+    lower_level: a lower bound on P(lo <= p), lo alone as a one-sided lower bound.
+
+    Exact procedures: two-sided (level, 1 - alpha/2, 1 - alpha/2), less (level, level, 1),
+    greater (level, 1, level), alpha = 1 - level. "auto": (c, level, level) with
+    c = 1 - 1.5 alpha when the two-sided upper bound at k = 1 is below 1/2 (then the two
+    data-chosen one-sided ends cannot both lose more than alpha/2 at the same p) and
+    c = 1 - 2 alpha otherwise (union of two one-sided level bounds). These are bounds, not the
+    exact infimum (0.9251 at n = 50, level 0.95); tests/test_stats.py checks them against the
+    exact coverage, summed from binomial probabilities.
+    """
+    _, n = _check_kn(0, n)
+    level = _check_level(level)
+    if alternative not in _ALTERNATIVES:
+        raise ValueError(f"alternative must be one of {_ALTERNATIVES}, got {alternative!r}")
+    alpha = 1.0 - level
+    if alternative == "two-sided":
+        return dict(coverage=level, upper_level=1.0 - alpha / 2, lower_level=1.0 - alpha / 2)
+    if alternative == "less":
+        return dict(coverage=level, upper_level=level, lower_level=1.0)
+    if alternative == "greater":
+        return dict(coverage=level, upper_level=1.0, lower_level=level)
+    h1 = 1.0 if n == 1 else beta_quantile(1.0 - alpha / 2, 2, n - 1)
+    cov = 1.0 - 1.5 * alpha if h1 < 0.5 else 1.0 - 2.0 * alpha
+    # rounded to 12 digits so that 0.95 gives 0.925, not 0.9249999999999999
+    return dict(coverage=max(round(cov, 12), 0.0), upper_level=level, lower_level=level)
+
+
+_EXACT_BITS = 4_000_000  # largest n * log2(denominator of rate) resolved in integer arithmetic
+
+
+def _cdf_le_alpha(f: int, n: int, rate: float, alpha: float, alpha_exact) -> bool:
+    """P(X <= f; n, rate) <= alpha, X ~ Binomial(n, rate), with rate and alpha taken as the
+    exact binary numbers they are. Decided in float64 unless the two sides agree to 1e-8
+    (a tie or a near-tie); then in exact integer arithmetic when n * log2(denominator of
+    rate) <= 4e6 bits (rate = 1/2: n up to 2e6; rate = 0.01, a 60-bit denominator: n up to 6.7e4),
+    else in float64."""
+    if f == 0:
+        c = math.exp(n * math.log1p(-rate))  # (1 - rate)^n
+    else:
+        c = binom_cdf(f, n, rate)
+    if c < alpha * (1.0 - 1e-8):
+        return True
+    if c > alpha * (1.0 + 1e-8):
+        return False
+    a, d = Fraction(rate).as_integer_ratio()  # rate = a / d, d a power of two
+    if n * d.bit_length() > _EXACT_BITS:
+        return c <= alpha
+    b = d - a
+    # sum_{j <= f} C(n, j) a^j b^(n-j) = b^(n-f) * sum_j C(n, j) a^j b^(f-j)
+    inner, cnj, aj, bj = 0, 1, 1, b**f
+    for j in range(f + 1):
+        inner += cnj * aj * bj
+        cnj = cnj * (n - j) // (j + 1)
+        aj *= a
+        bj //= b
+    num = inner * b ** (n - f)
+    an, ad = alpha_exact.as_integer_ratio()
+    return num * ad <= an * d**n
+
+
 def samples_needed(rate: float, confidence: float = 0.95, failures: int = 0) -> int:
-    """Smallest n such that observing `failures` events in n runs bounds the true rate below
-    `rate` at one-sided `confidence` (Clopper-Pearson upper bound <= rate).
+    """Smallest n such that observing `failures` events in n runs bounds the true rate by
+    `rate` at one-sided `confidence`: the one-sided ("less") Clopper-Pearson upper bound is
+    <= rate, i.e. P(X <= failures; n, rate) <= 1 - confidence (an exact tie reaches the target).
 
     Zero failures: n = ceil(ln(1-confidence)/ln(1-rate)): 299 for 1 % at 95 %, 2995 for 0.1 %.
+    rate and confidence are taken as the exact binary numbers they are (1 - confidence exactly);
+    ties and near-ties (float64 sides within 1e-8) are decided in integer arithmetic, so e.g.
+    samples_needed(0.5, 0.5, 10) = 21 (P(X <= 10; 21, 1/2) = 1/2 exactly).
+
+    With failures > 0 this is the n for the one-sided bound: the default ("auto") interval of
+    rate_with_ci reports the two-sided upper end at 0 < k < n, which is larger (it is the
+    1 - (1-confidence)/2 quantile), so it can still be above `rate` at this n.
     """
     rate = float(rate)
     if not (0.0 < rate < 1.0):
         raise ValueError(f"rate must lie in (0, 1), got {rate}")
     confidence = _check_level(confidence, "confidence")
-    if int(failures) != failures or failures < 0:
+    if isinstance(failures, (bool, np.bool_)) or int(failures) != failures or failures < 0:
         raise ValueError(f"failures must be a non-negative integer, got {failures}")
     failures = int(failures)
-    alpha = 1.0 - confidence
-    if failures == 0:
-        n = math.ceil(math.log(alpha) / math.log1p(-rate))
-        # guard against rounding at the boundary
-        while n > 1 and -math.expm1(math.log(alpha) / (n - 1)) <= rate:
-            n -= 1
-        while -math.expm1(math.log(alpha) / n) > rate:
-            n += 1
-        return int(n)
+    alpha_exact = 1 - Fraction(confidence)
+    alpha = float(alpha_exact)
 
     # upper bound <= rate  <=>  P(X <= failures; n, rate) <= alpha; decreasing in n
     def ok(n):
-        return binom_cdf(failures, n, rate) <= alpha
+        return _cdf_le_alpha(failures, n, rate, alpha, alpha_exact)
+
+    if failures == 0:
+        n = max(1, math.ceil(math.log(alpha) / math.log1p(-rate)))
+        while n > 1 and ok(n - 1):
+            n -= 1
+        while not ok(n):
+            n += 1
+        return int(n)
 
     lo = failures + 1
     hi = max(lo, 2 * math.ceil((failures + 1) / rate))
@@ -262,7 +411,18 @@ def rate_with_ci(mask, level: float = 0.95, *, valid=None, alternative: str = "a
     """Rate of True in a boolean mask with its Clopper-Pearson interval.
 
     valid: optional boolean mask of the samples that count (others are left out of n).
-    Returns dict(k, n, rate, lo, hi, level, method, one_sided).
+    alternative: as in clopper_pearson; the default "auto" is NOT an exact two-sided
+    procedure (see there): with it, quote hi as a level upper bound and lo as a level lower
+    bound, and (lo, hi) as an interval only at its "coverage".
+    Returns dict with
+      k, n, rate, lo, hi, level, method ("clopper-pearson");
+      procedure:   the alternative asked for ("auto", "two-sided", "less", "greater");
+      alternative: the one used for this k ("two-sided", "less" or "greater");
+      one_sided:   alternative != "two-sided";
+      interval:    in words, e.g. "two-sided", "one-sided upper bound (k = 0)",
+                   "two-sided ends of the auto procedure (0 < k < n)";
+      coverage, upper_level, lower_level: what the procedure guarantees for every true rate
+                   (interval_guarantee): P(lo <= p <= hi), P(p <= hi), P(lo <= p) at least.
     """
     m = np.asarray(mask)
     if m.dtype != bool:
@@ -283,6 +443,16 @@ def rate_with_ci(mask, level: float = 0.95, *, valid=None, alternative: str = "a
     eff = alternative
     if alternative == "auto":
         eff = "less" if k == 0 else ("greater" if k == n else "two-sided")
+        if k == 0:
+            interval = "one-sided upper bound (auto, k = 0)"
+        elif k == n:
+            interval = "one-sided lower bound (auto, k = n)"
+        else:
+            interval = "two-sided ends of the auto procedure (0 < k < n)"
+    else:
+        interval = {"two-sided": "two-sided", "less": "one-sided upper bound",
+                    "greater": "one-sided lower bound"}[alternative]
+    g = interval_guarantee(n, level, alternative)
     return dict(
         k=k,
         n=n,
@@ -293,21 +463,42 @@ def rate_with_ci(mask, level: float = 0.95, *, valid=None, alternative: str = "a
         method="clopper-pearson",
         one_sided=eff != "two-sided",
         alternative=eff,
+        procedure=alternative,
+        interval=interval,
+        coverage=g["coverage"],
+        upper_level=g["upper_level"],
+        lower_level=g["lower_level"],
     )
 
 
 def describe_rate(r: dict, what: str = "events") -> str:
-    """Plain words for a rate_with_ci dict."""
+    """Plain words for a rate_with_ci dict, claiming only what its procedure guarantees.
+
+    One-sided results say "upper bound" / "lower bound" at the level; a "two-sided" procedure
+    says "CI [lo, hi]" at the level; the two-sided ends of the "auto" procedure (0 < k < n)
+    are called one-sided level bounds each, with the pair's guaranteed coverage (e.g. "95 %
+    bounds [0.0123, 0.0456], each one-sided; together >= 92.5 %"), since (lo, hi) of "auto" is
+    not a level two-sided interval.
+    """
     pct = 100 * r["level"]
-    if r["k"] == 0:
-        return (
-            f"0/{r['n']} {what}; {pct:g} % upper bound on the rate {r['hi']:.3g}"
-        )
-    if r["k"] == r["n"]:
-        return f"{r['n']}/{r['n']} {what}; {pct:g} % lower bound on the rate {r['lo']:.3g}"
+    k, n = r["k"], r["n"]
+    eff = r.get("alternative", "less" if k == 0 else ("greater" if k == n else "two-sided"))
+    proc = r.get("procedure", "auto")
+    head = f"{k}/{n} {what}"
+    if eff == "less":
+        rate = "" if k == 0 else f" (rate {r['rate']:.3g})"
+        return f"{head}{rate}; {pct:g} % upper bound on the rate {r['hi']:.3g}"
+    if eff == "greater":
+        rate = "" if k == n else f" (rate {r['rate']:.3g})"
+        return f"{head}{rate}; {pct:g} % lower bound on the rate {r['lo']:.3g}"
+    if proc == "two-sided":
+        return f"{head} (rate {r['rate']:.3g}, {pct:g} % CI [{r['lo']:.3g}, {r['hi']:.3g}])"
+    cov = r.get("coverage")
+    if cov is None:
+        cov = interval_guarantee(n, r["level"], "auto")["coverage"]
     return (
-        f"{r['k']}/{r['n']} {what} (rate {r['rate']:.3g}, {pct:g} % CI "
-        f"[{r['lo']:.3g}, {r['hi']:.3g}])"
+        f"{head} (rate {r['rate']:.3g}; {pct:g} % bounds [{r['lo']:.3g}, {r['hi']:.3g}], "
+        f"each one-sided; together >= {100 * cov:.3g} %)"
     )
 
 

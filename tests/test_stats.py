@@ -1,4 +1,5 @@
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -103,3 +104,134 @@ def test_percentiles_with_counts_and_order_statistic_ci():
     # too few samples for a 99 % CI of the 1st percentile: NaN, said so
     small = stats.percentiles(np.arange(10.0), (1,), level=0.99)
     assert math.isnan(small["lo"][0])
+
+
+# --- issue 12, item 5: ndtri at the edges, samples_needed at exact ties, coverage of "auto"
+
+
+def test_ndtri_edges_against_scipy():
+    tiny = np.array([5e-324, 1e-320, 1e-315, 1e-310])  # subnormal
+    normal = np.array([2.2250738585072014e-308, 1e-300, 1e-100, 1e-20, 1e-10, 0.02425,
+                       np.nextafter(0.02425, 1), 0.3, 0.5, 0.7, 1 - 0.02425, 1 - 1e-10, 1 - 1e-15,
+                       1 - 2.0**-53, np.nextafter(1.0, 0.0)])
+    grid = np.concatenate([10.0 ** -np.linspace(0.31, 307, 400), 1 - 10.0 ** -np.linspace(0.31, 15.9, 400)])
+    for p, rtol in [(tiny, 2e-9), (normal, 1.2e-9), (grid, 1.2e-9)]:
+        x, ref = stats.ndtri(p), scipy_special.ndtri(p)
+        assert np.all(np.isfinite(x))
+        np.testing.assert_allclose(x, ref, rtol=rtol, atol=1e-300)
+    # the ends and outside the domain, as SciPy
+    edge = np.array([0.0, -0.0, 1.0, -1e-300, -1.0, 1.0 + 2.0**-52, 2.0, np.nan, np.inf, -np.inf])
+    np.testing.assert_array_equal(stats.ndtri(edge), scipy_special.ndtri(edge))
+    assert stats.ndtri(0.0) == -math.inf and stats.ndtri(1.0) == math.inf
+    assert stats.ndtri(np.zeros((2, 3))).shape == (2, 3)
+    # symmetric where 1 - p is exact
+    p = np.array([0.5 + 2.0**-30, 0.75, 0.9, 0.99, 1 - 2.0**-40])
+    np.testing.assert_array_equal(stats.ndtri(p), -stats.ndtri(1 - p))
+
+
+def _tail_le(f, n, rate, alpha):
+    """Exact: P(X <= f; n, rate) <= alpha for the binary numbers rate and alpha (Fractions)."""
+    rate, alpha = Fraction(rate), Fraction(alpha)
+    return sum(math.comb(n, j) * rate**j * (1 - rate) ** (n - j) for j in range(f + 1)) <= alpha
+
+
+def test_samples_needed_exact_ties():
+    # P(X <= f; 2f + 1, 1/2) = 1/2 exactly: the answer is 2f + 1 (was 2f + 2 for 51 of f = 1..100)
+    for f in range(1, 101):
+        n = stats.samples_needed(0.5, 0.5, f)
+        assert n == 2 * f + 1, f
+        assert _tail_le(f, n, 0.5, 0.5) and not _tail_le(f, n - 1, 0.5, 0.5)
+        assert sum(math.comb(n, j) for j in range(f + 1)) * 2 == 2**n  # the tie
+    # zero failures at exact ties: (1/2)^m = 2^-m, (1/4)^m = 2^-2m
+    assert [stats.samples_needed(0.5, 1 - 2.0**-m) for m in range(1, 54)] == list(range(1, 54))
+    assert [stats.samples_needed(0.75, 1 - 4.0**-m) for m in range(1, 27)] == list(range(1, 27))
+    assert stats.samples_needed(0.5, 0.5) == 1
+    # a tie in the f > 0 path away from 1/2: P(X <= 1; 3, 1/2) = 1/2, P(X <= 2; 4, 1/2) = 11/16
+    assert stats.samples_needed(0.5, 1 - 11 / 16, 2) == 4
+    assert stats.samples_needed(0.5, 1 - 11 / 16 + 2.0**-40, 2) == 5
+
+
+@pytest.mark.parametrize("rate,conf", [(0.01, 0.95), (0.1, 0.9), (0.05, 0.99), (0.3, 0.5)])
+def test_samples_needed_against_scipy(rate, conf):
+    alpha = 1 - conf
+    for f in range(0, 101, 1 if rate >= 0.1 else 7):
+        n = stats.samples_needed(rate, conf, f)
+        # none of these is within 1e-8 of a tie, so SciPy's float64 tail decides
+        assert scipy_stats.binom.cdf(f, n, rate) <= alpha, (f, n)
+        assert n == f + 1 or scipy_stats.binom.cdf(f, n - 1, rate) > alpha, (f, n)
+
+
+def _intervals(n, level, alternative):
+    ci = np.array([stats.clopper_pearson(k, n, level, alternative=alternative) for k in range(n + 1)])
+    return ci[:, 0], ci[:, 1]
+
+
+def _coverage_inf(n, lo, hi):
+    """Exact infimum over p in (0, 1) of P(lo(X) <= p <= hi(X)), P(p <= hi(X)), P(lo(X) <= p),
+    X ~ Bin(n, p), by summing binomial probabilities. Each is piecewise P(a <= X <= b) with
+    a, b fixed between interval ends, unimodal in p, so the infimum is a one-sided limit at
+    an end: evaluated 1e-12 (relative) either side of every end, plus a grid."""
+    e = np.concatenate([lo, hi])
+    e = e[(e > 0) & (e < 1)]
+    p = np.concatenate([e * (1 - 1e-12), e + (1 - e) * 1e-12, np.linspace(1e-6, 1 - 1e-6, 201)])
+    pmf = scipy_stats.binom.pmf(np.arange(n + 1)[None, :], n, p[:, None])
+    up = hi[None, :] >= p[:, None]
+    low = lo[None, :] <= p[:, None]
+    return ((pmf * (up & low)).sum(1).min(), (pmf * up).sum(1).min(), (pmf * low).sum(1).min())
+
+
+@pytest.mark.parametrize(
+    "level,ns",
+    [(0.95, (1, 4, 5, 8, 9, 10, 30, 50)), (0.99, (7, 11, 12, 20)), (0.9, (7, 8, 14))],
+)
+def test_exact_coverage_of_each_procedure(level, ns):
+    for n in ns:
+        lo2, hi2 = _intervals(n, level, "two-sided")
+        cov = {"two-sided": _coverage_inf(n, lo2, hi2)}
+        for alt in ("less", "greater"):
+            cov[alt] = _coverage_inf(n, *_intervals(n, level, alt))
+        loa, hia = lo2.copy(), hi2.copy()
+        loa[n], hia[0] = stats.clopper_pearson(n, n, level)[0], stats.clopper_pearson(0, n, level)[1]
+        assert np.array_equal(np.array([stats.clopper_pearson(k, n, level) for k in range(n + 1)]),
+                              np.stack([loa, hia], 1))
+        cov["auto"] = _coverage_inf(n, loa, hia)
+        for alt, (both, upper, lower) in cov.items():
+            g = stats.interval_guarantee(n, level, alt)
+            assert both >= g["coverage"] - 1e-9, (n, alt, both)
+            assert upper >= g["upper_level"] - 1e-9, (n, alt, upper)
+            assert lower >= g["lower_level"] - 1e-9, (n, alt, lower)
+            if alt != "auto":
+                assert g["coverage"] == level and both >= level - 1e-9
+        if level == 0.95 and n >= 5:
+            # auto is not a 95 % two-sided procedure: its pair misses more than 5 % for some p
+            assert cov["auto"][0] < 0.947, (n, cov["auto"])
+        if (level, n) == (0.95, 50):
+            assert cov["auto"][0] == pytest.approx(0.92508, abs=1e-5)  # the worst n <= 300
+            assert stats.interval_guarantee(n, level)["coverage"] == 0.925
+        if (level, n) == (0.99, 7):  # below 1 - 1.5 alpha: the 1 - 2 alpha branch is needed
+            assert cov["auto"][0] < 0.985 and stats.interval_guarantee(n, level)["coverage"] == 0.98
+
+
+def test_rate_with_ci_names_its_interval():
+    mask = np.zeros(200, bool)
+    mask[:7] = True
+    r = stats.rate_with_ci(mask)
+    assert r["procedure"] == "auto" and r["alternative"] == "two-sided" and r["coverage"] == 0.925
+    assert r["interval"] == "two-sided ends of the auto procedure (0 < k < n)"
+    assert r["upper_level"] == r["lower_level"] == 0.95
+    text = stats.describe_rate(r, "events")
+    assert "CI" not in text and "each one-sided" in text and "92.5 %" in text
+    r0 = stats.rate_with_ci(np.zeros(100, bool))
+    assert r0["interval"] == "one-sided upper bound (auto, k = 0)" and r0["upper_level"] == 0.95
+    assert "95 % upper bound" in stats.describe_rate(r0)
+    rn = stats.rate_with_ci(np.ones(100, bool))
+    assert rn["interval"] == "one-sided lower bound (auto, k = n)" and "lower bound" in stats.describe_rate(rn)
+    r2 = stats.rate_with_ci(mask, alternative="two-sided")
+    assert r2["coverage"] == 0.95 and r2["interval"] == "two-sided" and (r2["lo"], r2["hi"]) == (r["lo"], r["hi"])
+    assert "95 % CI [" in stats.describe_rate(r2)
+    r2z = stats.rate_with_ci(np.zeros(100, bool), alternative="two-sided")
+    assert r2z["hi"] == pytest.approx(1 - 0.025 ** 0.01) and "CI [0," in stats.describe_rate(r2z)
+    rl = stats.rate_with_ci(mask, alternative="less")
+    assert rl["lo"] == 0 and rl["interval"] == "one-sided upper bound" and "upper bound" in stats.describe_rate(rl)
+    with pytest.raises(ValueError, match="alternative"):
+        stats.interval_guarantee(10, 0.95, "both")
