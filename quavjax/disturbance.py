@@ -143,25 +143,21 @@ def make_spec(disturbance, params, dt: float | None = None):
 
 
 def check(params, spec: Spec, dt: float | None = None) -> None:
-    """Boundary checks on concrete params (ValueError naming the field and its range);
-    skipped for traced params."""
+    """Boundary checks on concrete params (ValueError naming the field and its range, from
+    quavjax.params.RANGES); skipped for traced params. The fields are checked whether or not
+    ``spec`` compiles their part in (a negative standard deviation means nothing either way)."""
     if is_traced(params):
         return
-    for f in GUST_FIELDS + NOISE_FIELDS:
-        if not np.all(_arr(params, f) >= 0):
-            raise ValueError(f"{f} must be >= 0 (a standard deviation), got {_arr(params, f)}")
-    if spec.n_gust and not np.all(_arr(params, "gust_omega") > 0):
-        raise ValueError(f"gust_omega must be > 0 [rad/s], got {_arr(params, 'gust_omega')}")
-    if spec.noise and not np.all(_arr(params, "noise_period") > 0):
-        raise ValueError(f"noise_period must be > 0 [s], got {_arr(params, 'noise_period')}")
-    d = _arr(params, "delay")
-    if not np.all(d >= 0):
-        raise ValueError(f"delay must be >= 0 [s], got {d}")
-    if spec.delay and dt is not None and not np.all((d == 0) | (d >= 2 * dt)):
-        raise ValueError(f"delay must be 0 or >= 2*dt = {2 * dt} (RK4 stability of the Pade states), got {d}")
-    s = _arr(params, "dist_seed")
-    if not np.all((s >= 0) & (s < SEED_MAX) & (s == np.round(s))):
-        raise ValueError(f"dist_seed must be an integer in [0, 2**24), got {s}")
+    from .params import check_params
+
+    check_params(params, batched=_batched(params), dt=dt, fields=DIST_FIELDS)
+
+
+DIST_FIELDS = GUST_FIELDS + ("gust_omega",) + NOISE_FIELDS + ("noise_period",) + DELAY_FIELDS + ("dist_seed",)
+
+
+def _batched(params) -> bool:
+    return np.ndim(getattr(params, "kappa1")) > 0
 
 
 def run_key(params):

@@ -230,20 +230,15 @@ def realise(U, xs: FullState, params, *, eta_meas=None, omega_meas=None, basis=N
     return Actuation(a_in, u_p, tau, w, S_a), rate
 
 
-def check(params, dt: float) -> None:
-    """Boundary checks on concrete params for the full model (ValueError naming the field);
-    skipped for traced params (simulate under jit / vmap / grad)."""
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params)):
-        return
-    def arr(name):
-        return np.asarray(getattr(params, name), dtype=float)
+# the Params fields only the full model reads (ranges: quavjax.params.RANGES)
+FIELDS = ("inertia", "rotor_b", "rotor_d", "arm", "omega_max", "motor_tau", "kappa3", "kappa4", "gamma_a",
+          "beta_a", "psi_a0", "cmd_omega", "cmd_zeta")
 
-    for name in ("inertia", "rotor_b", "rotor_d", "arm", "omega_max", "cmd_omega", "cmd_zeta"):
-        if not np.all(arr(name) > 0):
-            raise ValueError(f"{name} must be > 0 for the full model, got {arr(name)}")
-    for name in ("kappa3", "kappa4", "gamma_a", "beta_a"):
-        if not np.all(arr(name) >= 0):
-            raise ValueError(f"{name} must be >= 0 for the full model, got {arr(name)}")
-    tau = arr("motor_tau")
-    if not np.all((tau == 0) | (tau >= dt)):
-        raise ValueError(f"motor_tau must be 0 (no lag) or >= dt = {dt} (RK4 stability), got {tau}")
+
+def check(params, dt: float) -> None:
+    """Boundary checks on concrete params for the full model (ValueError naming the field, the
+    value and the range of quavjax.params.RANGES); skipped for traced leaves (simulate under
+    jit / vmap / grad). A batch (leading sample axis) is checked sample by sample."""
+    from .params import check_params
+
+    check_params(params, batched=np.ndim(params.kappa1) > 0, model="full", dt=dt, fields=FIELDS)

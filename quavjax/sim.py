@@ -17,7 +17,7 @@ from . import basis as rbf
 from . import controller, full, plant, theory
 from . import disturbance as dist_mod
 from .integrate import make_step
-from .params import Params
+from .params import Params, check_params
 from .reference import make_reference
 
 
@@ -162,9 +162,44 @@ def steps_for(t_final: float, dt: float) -> int:
     return int(n)
 
 
+def did_you_mean(word, options) -> str:
+    """' (did you mean X?)' for the closest of options to a misspelled word, else ''."""
+    import difflib
+
+    opts = [str(o) for o in options]
+    close = difflib.get_close_matches(str(word), opts, n=1, cutoff=0.6)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
 def check_choice(name, value, allowed):
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}")
+    try:
+        ok = value in allowed
+    except TypeError:  # an unhashable value
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}{did_you_mean(value, allowed)}")
+
+
+INTEGRATORS = ("rk4", "dopri5")
+
+
+def check_integrator_options(integrator: str = "rk4", *, compensated=False, noise=False, tol=None,
+                             names: Optional[dict] = None) -> None:
+    """The combinations of integrator options that cannot work together (ValueError), shared by
+    simulate_batch and the command line. names: how the message calls each option (the command
+    line's keys; default: the API's argument names)."""
+    nm = {"integrator": "integrator", "compensated": "compensated", "tol": "tol", "noise": "sensor noise",
+          **(names or {})}
+    check_choice(nm["integrator"], integrator, INTEGRATORS)
+    if integrator == "dopri5" and compensated:
+        raise ValueError(f"{nm['compensated']}=True is for {nm['integrator']}='rk4' (Kahan-summed fixed steps); "
+                         "dopri5 controls its error: drop it, or use rk4")
+    if integrator == "dopri5" and tol is not None:
+        raise ValueError(f"{nm['tol']} (choose the RK4 step) does not apply to {nm['integrator']}=dopri5: "
+                         "set its rtol instead")
+    if integrator == "dopri5" and noise:
+        raise ValueError(f"{nm['integrator']}='dopri5' does not support sensor noise (a piecewise-constant random "
+                         f"input; {nm['noise']}); use {nm['integrator']}='rk4', or switch the noise fields off")
 
 
 def make_setup(reference=None, basis=None, psi_star=0.0, disturbance=None) -> Setup:
@@ -221,7 +256,11 @@ def simulate(
     """One closed-loop run by fixed-step RK4; returns the trace every `save_every` steps.
 
     reference: None (the paper's helix), a dict such as {"kind": "hover", "point": [1, -1, 2]}
-    (kinds: helix, hover, step, figure8; see quavjax.reference), or a reference object.
+    (kinds: helix, hover, step, figure8; see quavjax.reference), or any callable
+    ``reference(t) -> (p_r, dp_r, ddp_r)`` (each (3,)), e.g. a lambda: one that is not a pytree of
+    arrays is compiled in as a constant (a new one compiles anew).
+    Every concrete Params value must lie in its range (quavjax.params.RANGES; ValueError naming
+    the field, the value and the range); NaN is refused.
     basis: a quavjax.basis.Basis (default: the paper's 16 diagonal centres, width 1).
     psi_star: the psi* used in L2 (default 0, the Psi = 0 choice of Theorem 1).
     compensated: Kahan-compensated state update (useful in float32 with small dt).
@@ -236,11 +275,13 @@ def simulate(
     check_choice("model", model, plant.MODELS)
     check_choice("law", law, controller.LAWS)
     n_steps = steps_for(t_final, dt)
-    if not (isinstance(save_every, int) and save_every >= 1 and n_steps % save_every == 0):
+    if isinstance(save_every, bool) or not (isinstance(save_every, int) and save_every >= 1
+                                             and n_steps % save_every == 0):
         raise ValueError(f"save_every must be an int >= 1 dividing the step count {n_steps}, got {save_every!r}")
+    # one parameter set, every concrete value in its range (quavjax.params.RANGES; traced leaves:
+    # shapes only); the full model's and the disturbances' fields included
+    check_params(params, where="params", model=model, dt=float(dt))
     spec = dist_mod.make_spec(disturbance, params, float(dt))
-    if model in full.MODELS:
-        full.check(params, float(dt))
     return _simulate(
         params.as_arrays(), make_setup(reference, basis, psi_star, spec),
         dt=float(dt), n_save=n_steps // save_every, save_every=save_every,

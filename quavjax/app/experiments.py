@@ -49,14 +49,16 @@ class Analysis:
     description: str = ""
     report: Optional[str] = None  # "module:section": options it takes as keywords go to it instead
     extra_options: tuple = ()  # options the analysis function itself takes
+    adaptive: bool = False  # runs integrator.method=dopri5 (the others integrate by fixed-step RK4)
 
 
 ANALYSES: dict[str, Analysis] = {}
 
 
-def analysis(name: str, *, needs=(), producer=None, description="", report=None, extra_options=()):
+def analysis(name: str, *, needs=(), producer=None, description="", report=None, extra_options=(), adaptive=False):
     def deco(fn):
-        ANALYSES[name] = Analysis(name, fn, tuple(needs), producer, description, report, tuple(extra_options))
+        ANALYSES[name] = Analysis(name, fn, tuple(needs), producer, description, report, tuple(extra_options),
+                                  bool(adaptive))
         return fn
 
     return deco
@@ -82,17 +84,30 @@ def missing(name: str) -> list[str]:
 
 def check(cfg: dict) -> None:
     """Refuse unknown analyses, unavailable ones and unknown options, before anything runs."""
+    from quavjax.sim import did_you_mean
+
     for name in cfg["analyses"]:
         if name not in ANALYSES:
-            raise ConfigError(f"analyses: unknown analysis {name!r}; known: {', '.join(sorted(ANALYSES))}")
+            raise ConfigError(f"analyses: unknown analysis {name!r}{did_you_mean(name, sorted(ANALYSES))} "
+                              f"(known: {', '.join(sorted(ANALYSES))})")
         miss = missing(name)
         if miss:
             raise AnalysisUnavailable(
                 f"the {name!r} analysis is not available in this install: missing {'; '.join(miss)}"
             )
+    method = (cfg.get("integrator") or {}).get("method", "rk4")
+    if method != "rk4":
+        fixed = [a for a in cfg["analyses"] if not ANALYSES[a].adaptive]
+        if fixed:
+            ok = sorted(a for a, v in ANALYSES.items() if v.adaptive)
+            raise ConfigError(
+                f"integrator.method={method} is run by the Monte Carlo analysis ({', '.join(ok)}) only; this "
+                f"experiment also runs {', '.join(fixed)} (fixed-step RK4): use integrator=rk4, or analyses=[{ok[0]}]"
+            )
     for name, opts in (cfg.get("analysis") or {}).items():
         if name not in ANALYSES:
-            raise ConfigError(f"analysis.{name}: unknown analysis; known: {', '.join(sorted(ANALYSES))}")
+            raise ConfigError(f"analysis.{name}: unknown analysis{did_you_mean(name, sorted(ANALYSES))} "
+                              f"(known: {', '.join(sorted(ANALYSES))})")
         if opts is None:
             continue
         if not isinstance(opts, dict):
@@ -106,7 +121,8 @@ def check(cfg: dict) -> None:
                 if k not in allowed:
                     raise ConfigError(
                         f"analysis.{name}.{k} is not an option of {a.producer}"
-                        + (f" or {a.report}" if a.report else "") + f"; options: {', '.join(sorted(allowed))}"
+                        + (f" or {a.report}" if a.report else "") + did_you_mean(k, sorted(allowed))
+                        + f" (options: {', '.join(sorted(allowed))})"
                     )
 
 
@@ -265,7 +281,8 @@ def _paper(ctx: Context) -> Output:
     sec = _section_or_fail(rp, result, ctx.outdir, "paper", **ctx.report_options("paper"))
     facts = getattr(result, "facts", {}) or {}
     head = {}
-    sc = facts.get("scalar", {}) if isinstance(facts, dict) else {}
+    law = facts.get("law", "scalar") if isinstance(facts, dict) else "scalar"
+    sc = facts.get(law, {}) if isinstance(facts, dict) else {}  # the configured law's numbers
     for k in ("rms_e1", "rms_e1_tail", "max_e1", "adapt_final", "nn_term_peak_over_kappa2", "Uz_le0_time"):
         if isinstance(sc.get(k), (int, float)):
             head[f"paper.{k}"] = sc[k]
@@ -348,6 +365,7 @@ def _run_mc(ctx: Context):
     producer="quavjax.mc:simulate_batch",
     report="quavjax.report.mc:section",
     description="Monte Carlo over the uncertain quantities (uncertainty.*, mc.*)",
+    adaptive=True,
 )
 def _robustness(ctx: Context) -> Output:
     import os
@@ -356,6 +374,7 @@ def _robustness(ctx: Context) -> Output:
     from quavjax.report import mc as rmc
 
     results = ctx.mc_results()
+    results.metadata["params_replaced_by_uncertainty"] = _params_replaced(ctx)  # said loudly in the section
     results.to_npz(os.path.join(ctx.outdir, "mc_results.npz"))
     ropts = ctx.report_options("robustness")
     sec = _section_or_fail(rmc, results, ctx.outdir, "robustness", **ropts)
@@ -373,6 +392,34 @@ def _robustness(ctx: Context) -> Output:
                 and k not in ("tol", "settle_time", "level", "n_worst", "seed")):
             head.setdefault(f"mc.{k}", v)
     return Output(sec, summary=s, headline=head)
+
+
+def _params_replaced(ctx: Context) -> list:
+    """params.* fields set to a value other than the default that the Monte Carlo does not use,
+    because uncertainty.fields has an entry for them (the sample's value comes from the entry).
+    The Monte Carlo keeps drawing them (the experiment's uncertainty box is what it is); the
+    report says so with a WARNING verdict, so a set value is never replaced silently."""
+    import numpy as np
+
+    from quavjax.params import Params
+
+    fields = (ctx.cfg.get("uncertainty") or {}).get("fields") or {}
+    default = Params()
+    out = []
+    for name in fields:
+        if name not in ctx.cfg["params"]:
+            continue
+        v, d = np.asarray(ctx.cfg["params"][name], float), np.asarray(getattr(default, name), float)
+        if v.shape != d.shape or not np.allclose(v, d, rtol=1e-12, atol=0, equal_nan=True):
+            out.append({"field": name, "value": _short(v), "default": _short(d)})
+    return out
+
+
+def _short(a) -> str:
+    import numpy as np
+
+    a = np.asarray(a, float)
+    return f"{float(a):g}" if a.ndim == 0 else "[" + ", ".join(f"{x:g}" for x in a.reshape(-1)) + "]"
 
 
 def simple_analysis(name: str, producer: str, report_module: str, *, description: str = "", extra=None,

@@ -162,14 +162,18 @@ def register() -> None:
 
 # ----------------------------------------------------------------------------- validation
 
-# (field, lower bound, inclusive?) for the known Params fields; other fields: finite.
-_POSITIVE = {"kappa1", "kappa2", "gamma", "m", "g", "Gamma"}
-_NONNEG = {"beta", "sigma"}
-_POSITIVE_OR_INF = {"thrust_max", "tilt_max"}
+# The allowed range of every Params field is quavjax.params.RANGES (one table for the API and
+# the command line); this module checks types and shapes, then asks it.
 
 PRECISIONS = ("float32", "float64")
 INTEGRATORS = ("rk4", "dopri5")
 FORMATS = ("html", "md", "json")
+
+
+def did_you_mean(word, options) -> str:
+    from quavjax.sim import did_you_mean as dym
+
+    return dym(word, options)
 
 
 def _num(key, v):
@@ -178,63 +182,38 @@ def _num(key, v):
     return float(v)
 
 
-def _infinite_default(name: str, x: float) -> bool:
-    """A field whose default is +-inf ("no limit") may be set to the same infinity."""
-    from quavjax.params import Params
-
-    d = getattr(Params(), name, 0.0)
-    try:
-        d = float(d)
-    except (TypeError, ValueError):
-        return False
-    return math.isinf(d) and math.copysign(1, d) == math.copysign(1, x)
-
-
-def _check_params(p: dict) -> dict:
-    from quavjax.params import VECTOR_FIELDS, field_names
+def _check_params(p: dict, *, model=None, dt=None) -> dict:
+    from quavjax.params import VECTOR_FIELDS, check_value, field_names
 
     names = field_names()
     unknown = sorted(set(p) - set(names))
     if unknown:
-        raise ConfigError(f"params.{unknown[0]} is not a parameter; parameters are: {', '.join(names)}")
+        hint = did_you_mean(unknown[0], names)
+        raise ConfigError(f"params.{unknown[0]} is not a parameter"
+                          + (hint.replace("mean '", "mean 'params.") if hint else f" (parameters: {', '.join(names)})"))
     out = {}
     for k, v in p.items():
         key = f"params.{k}"
         if k in VECTOR_FIELDS:
             if not isinstance(v, (list, tuple)) or len(v) != 3:
                 raise ConfigError(f"{key} must be a list of 3 numbers, got {v!r}")
-            vals = [_num(f"{key}[{i}]", x) for i, x in enumerate(v)]
-            for i, x in enumerate(vals):
-                if not math.isfinite(x):
-                    raise ConfigError(f"{key}[{i}] must be finite, got {x}")
-            out[k] = vals
-            continue
-        if isinstance(v, (list, tuple)):  # a non-scalar field someone added: finite numbers
-            import numpy as np
-
-            arr = np.asarray(v, dtype=float)
-            if not np.all(np.isfinite(arr)):
-                raise ConfigError(f"{key} must hold finite numbers, got {v!r}")
-            out[k] = v
-            continue
-        x = _num(key, v)
-        if math.isnan(x):
-            raise ConfigError(f"{key} must be a number, got nan")
-        if k in _POSITIVE and not (x > 0 and math.isfinite(x)):
-            raise ConfigError(f"{key} must be a finite number > 0, got {x}")
-        elif k in _NONNEG and not (x >= 0 and math.isfinite(x)):
-            raise ConfigError(f"{key} must be a finite number >= 0, got {x}")
-        elif k in _POSITIVE_OR_INF and not x > 0:
-            raise ConfigError(f"{key} must be > 0 (inf for no limit), got {x}")
-        elif not math.isfinite(x) and k not in _POSITIVE_OR_INF and not _infinite_default(k, x):
-            raise ConfigError(f"{key} must be finite, got {x}")
-        out[k] = x
+            val = [_num(f"{key}[{i}]", x) for i, x in enumerate(v)]
+        elif isinstance(v, (list, tuple)):
+            raise ConfigError(f"{key} must be a number, got {v!r}")
+        else:
+            val = _num(key, v)
+        try:
+            check_value(k, val, where="params", model=model, dt=dt)
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
+        out[k] = val
     return out
 
 
 def _check_integrator(d: dict) -> dict:
     if d["method"] not in INTEGRATORS:
-        raise ConfigError(f"integrator.method must be one of {list(INTEGRATORS)}, got {d['method']!r}")
+        raise ConfigError(f"integrator.method must be one of {list(INTEGRATORS)}, got {d['method']!r}"
+                          f"{did_you_mean(d['method'], INTEGRATORS)}")
     dt, tf = _num("integrator.dt", d["dt"]), _num("integrator.t_final", d["t_final"])
     if not (dt > 0 and math.isfinite(dt)):
         raise ConfigError(f"integrator.dt must be a finite number > 0 [s], got {dt}")
@@ -252,9 +231,13 @@ def _check_integrator(d: dict) -> dict:
     rt = _num("integrator.rtol", d.get("rtol", 1e-6))
     if not (math.isfinite(rt) and rt > 0):
         raise ConfigError(f"integrator.rtol must be a finite number > 0, got {rt}")
-    if d["method"] == "dopri5" and d.get("tol") is not None:
-        raise ConfigError("integrator.tol (choose the RK4 step) does not apply to integrator.method=dopri5: "
-                          "set integrator.rtol instead")
+    from quavjax.sim import check_integrator_options
+
+    try:  # the API's rules for combining them (simulate_batch), with the command line's keys
+        check_integrator_options(d["method"], compensated=d.get("compensated", False), tol=d.get("tol"),
+                                 names=_INTEGRATOR_KEYS)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     sdt = _num("integrator.save_dt", d["save_dt"])
     if not (sdt > 0 and math.isfinite(sdt)):
         raise ConfigError(f"integrator.save_dt must be a finite number > 0 [s], got {sdt}")
@@ -262,6 +245,10 @@ def _check_integrator(d: dict) -> dict:
     want = max(1, min(n, round(sdt / dt)))
     se = max(k for k in range(1, want + 1) if n % k == 0)
     return {**d, "dt": dt, "t_final": tf, "save_every": int(se), "n_steps": int(n)}
+
+
+_INTEGRATOR_KEYS = {"integrator": "integrator.method", "compensated": "integrator.compensated",
+                    "tol": "integrator.tol", "noise": "params.noise_* or uncertainty.fields.noise_*"}
 
 
 def _check_basis(d: dict) -> dict:
@@ -281,29 +268,10 @@ def _check_basis(d: dict) -> dict:
 def _check_reference(d: dict) -> dict:
     from quavjax import reference as refmod
 
-    d = dict(d)
-    kind = d.get("kind", "helix")
-    if kind not in refmod.KINDS:
-        raise ConfigError(f"reference.kind must be one of {sorted(refmod.KINDS)}, got {kind!r}")
-    fields = refmod.KINDS[kind]._fields
-    for k, v in d.items():
-        if k == "kind":
-            continue
-        if k not in fields:
-            raise ConfigError(f"reference.{k} is not a field of the {kind!r} reference; fields: {', '.join(fields)}")
-        if isinstance(v, (list, tuple)):
-            if len(v) != 3:
-                raise ConfigError(f"reference.{k} must be a list of 3 numbers, got {v!r}")
-            for i, x in enumerate(v):
-                if not math.isfinite(_num(f"reference.{k}[{i}]", x)):
-                    raise ConfigError(f"reference.{k}[{i}] must be finite")
-        elif not math.isfinite(_num(f"reference.{k}", v)):
-            raise ConfigError(f"reference.{k} must be finite, got {v}")
-    if kind == "step" and "tau" in d and not d["tau"] > 0:
-        raise ConfigError(f"reference.tau must be > 0, got {d['tau']}")
-    if kind in ("helix", "figure8") and "omega" in d and not d["omega"] > 0:
-        raise ConfigError(f"reference.omega must be > 0, got {d['omega']}")
-    return d
+    try:
+        return refmod.check_spec(d, where="reference")
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 def _check_mc(d: dict) -> dict:
@@ -369,26 +337,31 @@ def validate(cfg) -> dict:
     known = {f.name for f in dataclasses.fields(QuavjaxConfig)}
     unknown = sorted(set(d) - known)
     if unknown:
-        raise ConfigError(f"{unknown[0]} is not a quavjax config key; keys are: {', '.join(sorted(known))}")
+        raise ConfigError(f"{unknown[0]} is not a quavjax config key{did_you_mean(unknown[0], sorted(known))} "
+                          f"(keys: {', '.join(sorted(known))})")
     if d["precision"] not in PRECISIONS:
-        raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {d['precision']!r}")
+        raise ConfigError(f"precision must be one of {list(PRECISIONS)}, got {d['precision']!r}"
+                          f"{did_you_mean(d['precision'], PRECISIONS)}")
     if not d["analyses"]:
         raise ConfigError("analyses must name at least one analysis")
     bad = set(d["report"]["formats"]) - set(FORMATS)
     if bad:
         raise ConfigError(f"report.formats: unknown format {sorted(bad)[0]!r}; allowed: {', '.join(FORMATS)}")
-    d["params"] = _check_params(d["params"])
     d["integrator"] = _check_integrator(d["integrator"])
+    from quavjax import controller, plant
+
+    for group, names in (("model", plant.MODELS), ("law", controller.LAWS)):
+        if d[group]["name"] not in names:
+            raise ConfigError(f"{group}.name must be one of {list(names)}, got {d[group]['name']!r}"
+                              f"{did_you_mean(d[group]['name'], names)}")
+    # the ranges that depend on dt (motor_tau for the full model, delay) need the step: with
+    # integrator.tol the step is chosen later and checked by the engine
+    dt = None if d["integrator"].get("tol") is not None else d["integrator"]["dt"]
+    d["params"] = _check_params(d["params"], model=d["model"]["name"], dt=dt)
     d["basis"] = _check_basis(d["basis"])
     d["reference"] = _check_reference(d["reference"] or {"kind": "helix"})
     d["mc"] = _check_mc(d["mc"])
     d["jax"] = _check_jax(d["jax"])
-    from quavjax import controller, plant
-
-    if d["model"]["name"] not in plant.MODELS:
-        raise ConfigError(f"model.name must be one of {list(plant.MODELS)}, got {d['model']['name']!r}")
-    if d["law"]["name"] not in controller.LAWS:
-        raise ConfigError(f"law.name must be one of {list(controller.LAWS)}, got {d['law']['name']!r}")
     return d
 
 

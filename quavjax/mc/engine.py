@@ -42,7 +42,7 @@ from .. import _xla
 from .. import basis as rbf
 from .. import controller, plant, sim
 from ..integrate import kahan_add, rk4_increment
-from ..params import VECTOR_FIELDS, Params, field_names
+from ..params import VECTOR_FIELDS, Params, check_params, field_names
 from ..reference import describe
 from . import metrics as metrics_mod
 from . import shared_step, store
@@ -468,8 +468,11 @@ def simulate_batch(
             raise ValueError(f"{name} must be a finite number > 0, got {val!r}")
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
-    if integrator == "dopri5" and compensated:
-        raise ValueError("compensated=True is for integrator='rk4' (Kahan-summed fixed steps); dopri5 controls its error")
+    sim.check_integrator_options(integrator, compensated=compensated)
+    # shapes, an empty batch, every value in its field's range (quavjax.params.RANGES; the full
+    # model's rules and the disturbance fields included); a NaN in a field every loop reads is
+    # flagged per sample (status non-finite), not refused
+    check_params(params_batch, where="params_batch", batched=True, model=model, dt=dt)
     host, n = _host_batch(params_batch)
     host_ex = _host_extras(extras, n)
     devs = _local_devices(devices)
@@ -498,9 +501,7 @@ def simulate_batch(
     if isinstance(disturbance, str) and disturbance == "auto":
         disturbance = dist_mod.spec_for(params_batch, dt)
     setup = sim.make_setup(reference, basis, psi_star, disturbance)
-    if integrator == "dopri5" and setup.disturbance is not None and setup.disturbance.noise:
-        raise ValueError("integrator='dopri5' does not support sensor noise (a piecewise-constant random input); "
-                         "use integrator='rk4', or switch the noise fields off")
+    sim.check_integrator_options(integrator, noise=setup.disturbance is not None and setup.disturbance.noise)
     # per device: the replicated inputs, and its share of every chunk (contiguous rows)
     dev_args = [jax.device_put((setup, jnp.asarray(blowup, dtype), jnp.asarray([rtol, atol], dtype)), d) for d in devs]
     share = chunk // n_dev

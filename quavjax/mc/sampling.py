@@ -23,7 +23,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..params import VECTOR_FIELDS, Params, field_names
+from ..params import VECTOR_FIELDS, Params, check_params, field_names
 from ..reference import make_reference
 from . import _sobol_table
 from .spec import Dist, UncertaintySpec
@@ -215,6 +215,31 @@ def unit_points(spec: UncertaintySpec, n: int, seed: int) -> np.ndarray:
     raise ValueError(f"design {spec.design!r} has no unit points")
 
 
+def check_size(spec: UncertaintySpec, n, *, where: str = "n") -> int:
+    """The sample count n of a validated spec's design (for ``grid``: None or exactly the grid's
+    size), or ValueError naming ``where``. Draws nothing."""
+    if spec.design == "grid":
+        levels = [len(grid_levels(dd, spec.grid_points)) for _, _, dd in spec.dimensions()]
+        size = int(np.prod(levels, dtype=np.int64))
+        if n is None:
+            n = size
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n != size:
+            shape = " x ".join(str(lv) for lv in levels) or "1"
+            raise ValueError(f"{where} must equal the grid's size {size} ({shape} levels) for design 'grid', got {n!r}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"{where} must be an int >= 1, got {n!r}")
+    if spec.design == "sobol" and n > 2**SOBOL_BITS:
+        raise ValueError(f"{where}: the Sobol design supports at most 2^{SOBOL_BITS} points, got {n}")
+    return int(n)
+
+
+def bytes_per_sample(spec: UncertaintySpec) -> int:
+    """Host memory ``sample`` needs per sample at its peak (float64): the arrays of the fields
+    the spec touches, the design's unit points and the transformed draws."""
+    width = sum(3 if f in VECTOR_FIELDS else 1 for f in spec.fields)
+    return 8 * (width + 2 * len(spec.dimensions()))
+
+
 def sample(spec, n: Optional[int], seed: int, base: Optional[Params] = None, *, reference=None) -> Params:
     """A Params batch of n samples (leading axis n on every leaf; NumPy float64 leaves; the
     fields the spec does not touch are read-only broadcast views of the base value).
@@ -228,18 +253,14 @@ def sample(spec, n: Optional[int], seed: int, base: Optional[Params] = None, *, 
     spec = spec.validate() if isinstance(spec, UncertaintySpec) else UncertaintySpec.from_dict(spec)
     seed = _check_seed(seed)
     dims = spec.dimensions()
+    n = check_size(spec, n)
     if spec.design == "grid":
         levels = [grid_levels(dd, spec.grid_points) for _, _, dd in dims]
-        size = int(np.prod([len(lv) for lv in levels], dtype=np.int64))
-        if n is None:
-            n = size
-        if n != size:
-            shape = " x ".join(str(len(lv)) for lv in levels) or "1"
-            raise ValueError(f"n must equal the grid's size {size} ({shape} levels) for design 'grid', got {n}")
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be an int >= 1, got {n!r}")
-    n = int(n)
     base = Params() if base is None else base  # the paper values, in float64
+    batched_base = any(np.ndim(getattr(base, f)) > (f in VECTOR_FIELDS) for f in field_names())
+    check_params(base, where="base", batched=batched_base)  # every value in its range
+    if reference is not None:
+        make_reference(reference)  # a bad reference is named even where no mode reads it
     cols: dict[str, np.ndarray] = {}
     for f in field_names():
         v = np.asarray(getattr(base, f), dtype=np.float64)

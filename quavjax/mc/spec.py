@@ -26,15 +26,15 @@ import math
 from collections.abc import Sequence
 from typing import Any, Dict, List, Mapping, Optional
 
-from ..params import VECTOR_FIELDS, field_names
+from ..params import VECTOR_FIELDS, check_support, field_names
 
 KINDS = ("fixed", "uniform", "normal", "truncnormal", "loguniform", "choice")
 DESIGNS = ("random", "lhs", "sobol", "grid")
 IC_MODES = ("absolute", "relative")
 AXES = ("x", "y", "z")
 
-# Hard domain limits: a distribution whose support leaves them is rejected up front.
-_POSITIVE = ("m",)
+# Domain limits: a distribution whose support leaves its field's range (quavjax.params.RANGES,
+# the ranges fixed values are held to) is rejected up front (params.check_support).
 
 
 def _num(x, where):
@@ -153,8 +153,20 @@ class Dist:
             return -math.inf, math.inf
         return min(self.values), max(self.values)
 
+    def reach(self) -> tuple[float, float]:
+        """The smallest and largest values ``sampling.transform`` can draw: the support, except
+        for a normal, whose draws lie within NORMAL_Z_MAX std of the mean (the uniforms are
+        clipped to [2^-53, 1 - 2^-53] before the inverse CDF)."""
+        if self.kind == "normal":
+            return self.mean - NORMAL_Z_MAX * self.std, self.mean + NORMAL_Z_MAX * self.std
+        return self.support()
+
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+# |Phi^-1(2^-53)| = 8.125: the farthest a normal draw gets from its mean, in std (rounded up)
+NORMAL_Z_MAX = 8.2
 
 
 _TAKES = {
@@ -217,11 +229,13 @@ class UncertaintySpec:
     grid_points: int = 5
 
     @staticmethod
-    def from_dict(d: Mapping | None, *, where: str = "uncertainty") -> "UncertaintySpec":
+    def from_dict(d: Mapping | None, *, where: str = "uncertainty", model=None, dt=None) -> "UncertaintySpec":
+        """model, dt: also hold the supports to the ranges that depend on them (motor_tau for
+        the full model, delay: 0 or >= 2 dt; see quavjax.params.RANGES)."""
         if d is None:
             d = {}
         if isinstance(d, UncertaintySpec):
-            return d.validate(where)
+            return d.validate(where, model=model, dt=dt)
         if not isinstance(d, Mapping):
             raise ValueError(f"{where} must be a mapping, got {type(d).__name__}")
         d = dict(d)
@@ -235,9 +249,13 @@ class UncertaintySpec:
         if not isinstance(fields_in, Mapping):
             raise ValueError(f"{where}.fields must be a mapping of parameter name to entry")
         fields = {name: _field_from(entry, f"{where}.fields.{name}") for name, entry in fields_in.items()}
-        return UncertaintySpec(fields=fields, **d).validate(where)
+        try:
+            spec = UncertaintySpec(fields=fields, **d)
+        except TypeError as e:  # pragma: no cover (unknown keys are refused above)
+            raise ValueError(f"{where}: {e}") from None
+        return spec.validate(where, model=model, dt=dt)
 
-    def validate(self, where: str = "uncertainty") -> "UncertaintySpec":
+    def validate(self, where: str = "uncertainty", *, model=None, dt=None) -> "UncertaintySpec":
         allowed = field_names()
         for name, val, opts in (
             ("design", self.design, DESIGNS),
@@ -276,15 +294,8 @@ class UncertaintySpec:
                 dist = _as_dist(fs.dist, w).validate(w)
                 dists = (dist,)
                 fs = FieldSpec(dist=dist, shared=bool(fs.shared))
-            if name in _POSITIVE:
-                for i, dd in enumerate(dists):
-                    lo, _ = dd.support()
-                    if not lo > 0:
-                        ww = w if len(dists) == 1 else f"{w}[{i}]"
-                        raise ValueError(
-                            f"{ww}: {name} must be > 0 but this {dd.kind} distribution reaches {lo}; "
-                            "bound it away from 0 (e.g. truncnormal with low > 0)"
-                        )
+            for i, dd in enumerate(dists):  # the draws must lie where fixed values are allowed
+                check_support(name, dd, w if len(dists) == 1 else f"{w}[{i}]", model=model, dt=dt)
             fields[name] = fs
         return dataclasses.replace(self, fields=fields)
 
