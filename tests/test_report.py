@@ -90,9 +90,45 @@ def test_summary_is_strict_json(report):
     text = open(paths["json"], encoding="utf-8").read()
     s = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
     d = s["sections"]["demo"]["data"]
-    assert d["nan"] is None and d["inf"] == "inf" and d["arr"] == [0, 1, 2] and d["f32"] == 1.5
-    assert s["bound_check"]["c_over_a"] == "inf"
+    # a non-finite number is null (never a string), and non_finite says what each null was
+    assert d["nan"] is None and d["inf"] is None and d["arr"] == [0, 1, 2] and d["f32"] == 1.5
+    assert s["bound_check"]["c_over_a"] is None
+    assert s["non_finite"] == {"/bound_check/c_over_a": "inf", "/sections/demo/data/nan": "nan",
+                               "/sections/demo/data/inf": "inf"}
+    assert '": "inf"' not in text.split('"non_finite"')[0]  # no value is the string "inf"
     assert s["verdicts"] == ["Demo <section>: bound held in 10/10 samples"]
+
+
+def test_strict_json_pointers_and_inf_strings():
+    obj, nf = document.strict_json({"a/b": [1.0, -math.inf, {"~": math.nan}], "s": "inf", "t": "text",
+                                    "n": np.array([np.inf, 2.0])})
+    assert obj == {"a/b": [1.0, None, {"~": None}], "s": None, "t": "text", "n": [None, 2.0]}
+    assert nf == {"/a~1b/1": "-inf", "/a~1b/2/~0": "nan", "/s": "inf", "/n/0": "inf"}
+    assert document.jsonable(math.inf) == "inf"  # the config listing keeps its spelling
+
+
+def test_verdicts_summary_comes_first_with_warnings_first(tmp_path):
+    secs = [Section("a", "A", text="a", verdicts=["fine"]),
+            Section("b", "B", text="b", verdicts=["ok too", "WARNING: params.K was replaced"])]
+    secs.append(document.collect_verdicts(secs))
+    assert secs[-1].verdicts == ["B: WARNING: params.K was replaced", "A: fine", "B: ok too"]
+    paths = document.write_report(secs, tmp_path, title="T")
+    md = open(paths["md"], encoding="utf-8").read()
+    assert re.findall(r"^## (.+)$", md, flags=re.M) == ["Summary of verdicts", "A", "B"]
+    assert md.index("1. B: WARNING") < md.index("## A")
+    html = open(paths["html"], encoding="utf-8").read()
+    assert html.index("Summary of verdicts") < html.index("<h2>A</h2>")
+
+
+def test_rates_print_significant_digits():
+    from quavjax.report.mc import fmt_rate
+
+    assert fmt_rate(3e-6) == "3e-06"  # a million-sample upper bound is not "0.0000"
+    assert fmt_rate(0.0) == "0" and fmt_rate(1.0) == "1"
+    assert fmt_rate(1 - 3e-6).startswith("0.999997")  # nor a lower bound near 1 "1.0000"
+    assert fmt_rate(0.0457) == "0.0457" and fmt_rate(0.5) == "0.5000"
+    for x in (1e-7, 2.5e-5, 0.01234, 0.3, 0.99, 0.99999, 1 - 1e-7):
+        assert abs(float(fmt_rate(x)) - x) <= 0.006 * min(x, 1 - x)
 
 
 def test_missing_figure_and_bad_table_refused(tmp_path):

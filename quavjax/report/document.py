@@ -5,8 +5,13 @@
 - ``report.md`` holds the same text and tables and links the PNG files beside it.
 - ``summary.json`` is machine-readable: run metadata, every section's ``data`` under
   ``sections.<key>``, the verdict list, and any extra top-level entries the caller gives
-  (e.g. ``bound_check``). Non-finite floats become ``null`` (NaN) or the strings
-  ``"inf"`` / ``"-inf"``, so the file is strict JSON.
+  (e.g. ``bound_check``). It is strict JSON: a non-finite float is written as ``null`` (so
+  every number field holds a number or null, never a string), and the top-level
+  ``non_finite`` object maps the JSON Pointer (RFC 6901) of each such value to what it was,
+  ``"inf"``, ``"-inf"`` or ``"nan"`` (``strict_json``).
+
+The "verdicts" section (``collect_verdicts``), wherever the caller puts it in the list, is
+rendered first, right under the title: a reader sees every verdict before the details.
 
 The writers compute nothing; they check that every figure a section names exists.
 """
@@ -30,6 +35,7 @@ __all__ = [
     "format_value",
     "jsonable",
     "markdown_to_html",
+    "strict_json",
     "summary_dict",
     "to_html",
     "to_markdown",
@@ -41,30 +47,52 @@ __all__ = [
 
 
 def jsonable(x: Any) -> Any:
-    """A strict-JSON version of x: NumPy/JAX scalars and arrays to Python, NaN to None,
-    +-inf to "inf"/"-inf", tuples to lists, dataclasses and NamedTuples to dicts."""
+    """A JSON-able version of x: NumPy/JAX scalars and arrays to Python, NaN to None,
+    +-inf to "inf"/"-inf", tuples to lists, dataclasses and NamedTuples to dicts.
+    (summary.json uses ``strict_json``, which writes every non-finite float as null.)"""
+    return _conv(x, "", None)
+
+
+def strict_json(x: Any) -> tuple[Any, dict]:
+    """(x as JSON with every non-finite float as None, {JSON Pointer: "inf" | "-inf" | "nan"}):
+    number fields hold a number or null, never a string, and nothing is lost. The strings
+    "inf" / "-inf" (how some analyses' own summaries spell infinity) are treated the same."""
+    found: dict[str, str] = {}
+    return _conv(x, "", found), found
+
+
+def _pointer(k) -> str:
+    return str(k).replace("~", "~0").replace("/", "~1")
+
+
+def _conv(x: Any, path: str, found: dict | None) -> Any:
+    if isinstance(x, str) and found is not None and x in ("inf", "-inf"):  # an analysis' own jsonable
+        found[path] = x
+        return None
     if x is None or isinstance(x, (bool, str)):
         return x
     if isinstance(x, int):
         return x
     if isinstance(x, float):
-        if math.isnan(x):
-            return None
-        if math.isinf(x):
-            return "inf" if x > 0 else "-inf"
-        return x
+        if math.isfinite(x):
+            return x
+        word = "nan" if math.isnan(x) else ("inf" if x > 0 else "-inf")
+        if found is None:
+            return None if word == "nan" else word
+        found[path] = word
+        return None
     if isinstance(x, dict):
-        return {str(k): jsonable(v) for k, v in x.items()}
+        return {str(k): _conv(v, f"{path}/{_pointer(k)}", found) for k, v in x.items()}
     if hasattr(x, "_asdict") and callable(x._asdict):  # NamedTuple
-        return jsonable(x._asdict())
+        return _conv(x._asdict(), path, found)
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return jsonable({f.name: getattr(x, f.name) for f in dataclasses.fields(x)})
+        return _conv({f.name: getattr(x, f.name) for f in dataclasses.fields(x)}, path, found)
     if isinstance(x, (list, tuple, set, frozenset)):
-        return [jsonable(v) for v in x]
+        return [_conv(v, f"{path}/{i}", found) for i, v in enumerate(x)]
     if hasattr(x, "tolist") and callable(x.tolist):  # numpy / jax arrays and scalars
-        return jsonable(x.tolist())
+        return _conv(x.tolist(), path, found)
     if hasattr(x, "item") and callable(x.item):
-        return jsonable(x.item())
+        return _conv(x.item(), path, found)
     if isinstance(x, os.PathLike):
         return os.fspath(x)
     if isinstance(x, (_dt.datetime, _dt.date)):
@@ -133,14 +161,27 @@ def collect_verdicts(sections: Iterable[Section]) -> Section:
         data[s.key] = list(s.verdicts)
         for v in s.verdicts:
             lines.append(f"{s.title}: {v}")
-    text = "" if lines else "No section gave a verdict."
-    return Section(key="verdicts", title="Verdicts", text=text, verdicts=lines, data=data)
+    # warnings first: a reader who stops after the first lines has seen them
+    lines = [v for v in lines if _is_warning(v)] + [v for v in lines if not _is_warning(v)]
+    text = ("Every verdict of the sections below, in one list (warnings first); each is stated again in its "
+            "section, beside the numbers it rests on." if lines else "No section gave a verdict.")
+    return Section(key="verdicts", title="Summary of verdicts", text=text, verdicts=lines, data=data)
+
+
+def _is_warning(v: str) -> bool:
+    return ": WARNING" in v[:200] or v.startswith("WARNING")
+
+
+def _verdicts_first(sections: Sequence[Section]) -> list[Section]:
+    secs = list(sections)
+    return [s for s in secs if s.key == "verdicts"] + [s for s in secs if s.key != "verdicts"]
 
 
 # ----------------------------------------------------------------------------- markdown
 
 
 def to_markdown(sections: Sequence[Section], title: str, *, subtitle: str = "") -> str:
+    sections = _verdicts_first(sections)
     out = [f"# {title}", ""]
     if subtitle:
         out += [subtitle, ""]
@@ -317,6 +358,7 @@ def _html_table(t: Table) -> str:
 
 def to_html(sections: Sequence[Section], outdir: str, title: str, *, subtitle: str = "") -> str:
     """The self-contained page (figures read from outdir and embedded)."""
+    sections = _verdicts_first(sections)
     body = [f"<h1>{html.escape(title)}</h1>"]
     if subtitle:
         body.append(f'<p class="sub">{_inline(subtitle)}</p>')
@@ -360,7 +402,9 @@ def summary_dict(sections: Sequence[Section], extra: dict | None = None) -> dict
     if not verdicts:
         verdicts = [f"{s.title}: {v}" for s in sections for v in s.verdicts]
     out["verdicts"] = verdicts
-    return jsonable(out)
+    obj, non_finite = strict_json(out)
+    obj["non_finite"] = non_finite
+    return obj
 
 
 # ----------------------------------------------------------------------------- all

@@ -66,10 +66,102 @@ def _fmt(x) -> str:
     return f"{x:.4g}"
 
 
+def fmt_rate(x) -> str:
+    """A rate or interval end with significant digits: 3 of the distance to the nearer of 0
+    and 1, so neither 3e-6 nor 0.999997 prints as a bare 0 or 1 (exactly 0 and 1 do)."""
+    if x is None:
+        return "–"
+    x = float(x)
+    if not math.isfinite(x):
+        return str(x)
+    if x == 0 or x == 1:
+        return f"{x:g}"
+    near = min(abs(x), abs(1 - x))
+    if x < 1e-3:
+        return f"{x:.3g}"
+    decimals = max(4, 2 - math.floor(math.log10(near)))
+    return f"{x:.{decimals}f}"
+
+
 def _rate_row(what, mask, level):
     r = stats.rate_with_ci(mask, level)
-    return r, [what, f"{r['k']}/{r['n']}", f"{r['rate']:.4f}", f"[{r['lo']:.4f}, {r['hi']:.4f}]",
+    return r, [what, f"{r['k']}/{r['n']}", fmt_rate(r["rate"]), f"[{fmt_rate(r['lo'])}, {fmt_rate(r['hi'])}]",
                "one-sided" if r["one_sided"] else "two-sided"]
+
+
+_DIST_WORDS = {
+    "uniform": lambda d: f"uniform on [{_fmt(d['low'])}, {_fmt(d['high'])}]",
+    "loguniform": lambda d: f"log-uniform on [{_fmt(d['low'])}, {_fmt(d['high'])}]",
+    "normal": lambda d: f"normal (mean {_fmt(d['mean'])}, std {_fmt(d['std'])})",
+    "truncnormal": lambda d: (f"normal (mean {_fmt(d['mean'])}, std {_fmt(d['std'])}) truncated to "
+                              f"[{_fmt(d.get('low', -math.inf))}, {_fmt(d.get('high', math.inf))}]"),
+    "choice": lambda d: "one of {" + ", ".join(_fmt(v) for v in d["values"]) + "}",
+    "fixed": lambda d: f"fixed at {_fmt(d['value'])}",
+}
+
+
+def _dist_words(d: dict) -> str:
+    f = _DIST_WORDS.get(d.get("kind"))
+    return f(d) if f else str(d)
+
+
+def _field_words(name: str, fs: dict, spec: dict) -> str:
+    """'K: uniform on [0, 1] kg/s, each axis drawn independently' for one uncertainty field."""
+    unit = _PARAM_UNITS.get(name)
+    u = f" {unit}" if unit else ""
+    if "axes" in fs:
+        body = "; ".join(f"{ax} {_dist_words(d)}{u}" for ax, d in zip("xyz", fs["axes"]))
+    else:
+        body = _dist_words(fs["dist"]) + u
+        if name in _VECTOR:
+            body += ", one draw shared by the three axes" if fs.get("shared") else ", each axis drawn independently"
+    mode = spec.get(f"{name}_mode")
+    if mode == "relative":
+        base = {"p0": "p_r(0)", "v0": "ṗ_r(0)", "psi0": "params.psi0"}.get(name, "the base value")
+        body += f" (added to {base})"
+    return f"{name}: {body}"
+
+
+_VECTOR = ("K", "p0", "v0", "wind", "inertia", "gust_std", "noise_p", "noise_v", "noise_att", "noise_rate")
+_FIXED_SHOWN = (("kappa1", "κ1"), ("kappa2", "κ2"), ("gamma", "γ"), ("beta", "β"), ("psi0", "ψ̂(0)"), ("m", "m"),
+                ("K_x", "K_x"), ("K_y", "K_y"), ("K_z", "K_z"))
+
+
+def sampling_words(res: Results) -> tuple[str, list[str]]:
+    """(a sentence on what was drawn from what and what stayed fixed, the WARNING verdicts for
+    params.* values that the draw replaced)."""
+    md = res.metadata
+    meta = md.get("meta", {}) or {}
+    spec = meta.get("spec") or {}
+    fields = spec.get("fields") or {}
+    t = res.table
+    if fields:
+        s = ("Drawn (" + ", ".join(f"{k} {meta[k]}" for k in ("design", "seed") if k in meta) + "): "
+             + "; ".join(_field_words(k, v, spec) for k, v in fields.items()) + ".")
+    elif spec:
+        s = "Nothing is drawn (uncertainty.fields is empty): every sample is the nominal params.*."
+    else:
+        s = "What was drawn is not recorded in this result's metadata."
+    fixed = []
+    for col, label in _FIXED_SHOWN:
+        if col in t and col.split("_")[0] not in fields:
+            v = np.asarray(t[col], dtype=np.float64)
+            if v.size and np.all(v == v[0]):
+                fixed.append(f"{label} = {_fmt(v[0])}")
+    if fixed and fields:
+        s += " Held fixed in every sample (read from the table): " + ", ".join(fixed) + "; every other parameter not drawn is params.*."
+    warnings = []
+    for w in md.get("params_replaced_by_uncertainty") or []:
+        name = w["field"]
+        fs = fields.get(name)
+        what = _field_words(name, fs, spec).split(": ", 1)[1] if fs else "the uncertainty entry"
+        warnings.append(
+            f"WARNING: params.{name} = {w['value']} was set (the default is {w['default']}), but this Monte Carlo "
+            f"replaces it by uncertainty.fields.{name} ({what}): the set value is NOT used in the Monte Carlo "
+            f"(the other sections use it). To hold it fixed here, drop the entry: '~uncertainty.fields.{name}' "
+            "(or uncertainty=none)."
+        )
+    return s, warnings
 
 
 def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95, metric: str = "max_e1_after",
@@ -254,13 +346,20 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
                                   "‖e1(t)‖ of the worst samples (their parameters in the table); a failed "
                                   "sample's curve ends at its failure."))
 
+    integ = str(cfg.get("integrator", "rk4"))
+    integ_words = ("RK4 dt" if integ == "rk4" else f"{integ} (adaptive steps), metric grid dt") if integ else "dt"
+    ref = cfg.get("reference") or {}
+    ref_words = f", {ref['kind']} reference" if isinstance(ref, dict) and ref.get("kind") else ""
     text = (
-        f"{n} closed-loop runs ({cfg.get('model', '?')} model, {cfg.get('law', '?')} law, RK4 dt = "
+        f"{n} closed-loop runs ({cfg.get('model', '?')} model, {cfg.get('law', '?')} law{ref_words}, {integ_words} = "
         f"{_fmt(cfg.get('dt'))} s over {_fmt(cfg.get('t_final'))} s, {cfg.get('dtype', '?')}"
         + "".join(f", {k} {md['meta'][k]}" for k in ("design", "seed") if k in md.get("meta", {}))
         + f"): {counts['ok']} ok, {counts['diverged']} diverged, {counts['non_finite']} non-finite. "
         "Statistics are over ok samples with finite values; rates are over all samples."
     )
+    drawn_text, sampling_warnings = sampling_words(res)
+    text += "\n\n" + drawn_text
+    verdicts[:0] = sampling_warnings
     meta = md.get("meta", {})
     if "dt_choice" in meta:
         c = meta["dt_choice"]
@@ -283,7 +382,8 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
             verdicts.append(f"ACCURACY: {len(tc['status_disagrees'])} table status(es) contradicted by the reference solve")
     data = {"accuracy": acc, "counts": counts, "success": s.get("success"), "rates": {"success": r_succ, "diverged": r_div,
                                                                       "non_finite": r_nf},
-            "tol": tol, "settle_time": settle, "drawn": drawn,
+            "tol": tol, "settle_time": settle, "drawn": drawn, "sampling": drawn_text,
+            "params_replaced_by_uncertainty": md.get("params_replaced_by_uncertainty") or [],
             "metrics": {k: {"count": v["count"], "mean": v["mean"], "p50": v["percentiles"].get("p50"),
                             "p95": v["percentiles"].get("p95"), "max": v["max"]} for k, v in s["metrics"].items()}}
     return Section(key="monte_carlo", title="Monte Carlo robustness", text=text, figures=figures, tables=tables,
