@@ -328,9 +328,10 @@ def trace_vs_table(table, traces, dtype, n_steps, dt):
     return out
 
 
-def run_settings(configs, settings, n, t_final, dt, n_traced, work, parallel=True, perturb=()):
+def run_settings(configs, settings, n, t_final, dt, n_traced, work, parallel=True, perturb=(), wait=True):
     """One fresh worker process per setting (run side by side: compilation is mostly one core
-    each); returns {setting: (out_dir, info)}."""
+    each); returns {setting: (out_dir, info)}. wait=False (one setting): returns a function
+    that waits for it and returns its out_dir."""
     procs = {}
     for name, env_over in settings.items():
         d = os.path.join(work, name.replace(" ", "_"))
@@ -346,18 +347,23 @@ def run_settings(configs, settings, n, t_final, dt, n_traced, work, parallel=Tru
                                                 text=True, stdout=log, stderr=subprocess.STDOUT))
         if not parallel:
             procs[name][2].wait()
-    res = {}
-    for name, (d, log, p) in procs.items():
-        rc = p.wait(timeout=3600)
-        log.close()
-        with open(os.path.join(d, "worker.log")) as fh:
-            text = fh.read()
-        print(f"setting {name!r}:\n{text}", flush=True)
-        if rc:
-            raise RuntimeError(f"worker for setting {name!r} failed:\n{text[-4000:]}")
-        with open(os.path.join(d, "info.json")) as fh:
-            res[name] = (d, json.load(fh))
-    return res
+    if not wait:
+        (name,) = procs
+        return lambda: _finish(name, *procs[name])[0]
+    return {name: _finish(name, *v) for name, v in procs.items()}
+
+
+def _finish(name, d, log, p):
+    """Wait for one setting's worker; (out_dir, info)."""
+    rc = p.wait()
+    log.close()
+    with open(os.path.join(d, "worker.log")) as fh:
+        text = fh.read()
+    print(f"setting {name!r}:\n{text}", flush=True)
+    if rc:
+        raise RuntimeError(f"worker for setting {name!r} failed:\n{text[-4000:]}")
+    with open(os.path.join(d, "info.json")) as fh:
+        return d, json.load(fh)
 
 
 def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work=None):
@@ -400,15 +406,16 @@ def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work
     need = [c for c, row in zip(configs, rows) if any(p["unexplained"] for p in row["pairs"].values())]
     if need:
         first = names[0]
-        env_run = run_settings(need, {first: settings[first]}, n, t_final, dt, n_traced,
-                               os.path.join(work, "envelope"), perturb=PERTURB_SEEDS)
-        d_env = env_run[first][0]
+        env_runs = {seed: run_settings(need, {f"{first}-p{seed}": settings[first]}, n, t_final, dt, n_traced,
+                                       os.path.join(work, "envelope"), perturb=(seed,), wait=False)
+                    for seed in PERTURB_SEEDS}  # one process per sign pattern, side by side
+        env_dirs = {seed: wait() for seed, wait in env_runs.items()}
         for c in need:
             row = rows[configs.index(c)]
             base = row["_tables"][first]
             sensitive = np.zeros(len(base["status"]), bool)
             for seed in PERTURB_SEEDS:
-                with np.load(os.path.join(d_env, f"{name_of(c)}.p{seed}.table.npz")) as z:
+                with np.load(os.path.join(env_dirs[seed], f"{name_of(c)}.p{seed}.table.npz")) as z:
                     sensitive |= sample_differs(base, {k: z[k] for k in z.files}, *pair_args(c))[0]
             row["rounding_sensitive"] = np.nonzero(sensitive)[0].tolist()
             for a, b in itertools.combinations(names, 2):
