@@ -409,7 +409,8 @@ class BoundCheckResult:
         return {k: (v[:, j] if v.ndim == 2 else v) for k, v in self.table.items()}
 
     def rates(self, choice: str) -> dict:
-        """Violation rates among the samples with a bound (a > 0), Clopper-Pearson intervals."""
+        """Violation rates among the samples with a bound (a > 0), with Clopper-Pearson bounds
+        (each end one-sided at the level)."""
         t = self.choice_table(choice)
         has = t["bound_exists"] & t["finite"]
         out = {"n_with_bound": int(has.sum()), "n_no_bound": int((~t["bound_exists"]).sum()),
@@ -423,7 +424,7 @@ class BoundCheckResult:
 
     def summary(self) -> dict:
         """JSON-able: per choice the constants and checks (floats when N = 1, else percentiles
-        with their sample counts), violation rates with Clopper-Pearson intervals, verdicts."""
+        with their sample counts), violation rates with Clopper-Pearson bounds, verdicts."""
         keys = ("a", "c", "c_over_a", "psi_star", "sup_eps", "L2_0", "L2_final", "max_L2_over_envelope",
                 "t_max_L2_over_envelope", "c_env_needed", "max_r", "c_pass1", "ultimate_L2", "ultimate_e1",
                 "e1_bound", "final_e1", "outside_fraction")

@@ -268,7 +268,7 @@ class ClaimsResult:
                      f"matrix {t['ultimate_e1_matrix'][0]:.3g} m")
             if a["psi_smaller"] is not None:
                 v.append("amplitude across samples: max psi_hat < max ||W_hat|| in "
-                         + stats.describe_rate(a["psi_smaller"], "samples").replace(" samples", " samples", 1)
+                         + stats.describe_rate(a["psi_smaller"], "samples")
                          + "; like-for-like sqrt(max psi_hat) < max ||W_hat|| in "
                          + stats.describe_rate(a["sqrt_psi_smaller"], "samples"))
         act = self.activity

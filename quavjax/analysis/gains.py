@@ -21,7 +21,8 @@ quavjax.mc.simulate_batch and classifies each run:
 Default track_tol = 1 m: with gains of order 1 the steady z-offset g/(kappa1 kappa2) of the
 gravity term the NN barely cancels (docs/equations.md) is itself about 1 m; the table keeps
 ultimate ||e1|| / (g/(kappa1 kappa2)) for that comparison.
-Rates per region come with Clopper-Pearson intervals.
+Rates per region come with Clopper-Pearson bounds (stats.rate_with_ci, alternative "auto":
+each end a one-sided bound at the level; stats.interval_guarantee says what the pair covers).
 """
 
 from __future__ import annotations
