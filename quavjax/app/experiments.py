@@ -415,6 +415,23 @@ def _params_replaced(ctx: Context) -> list:
     return out
 
 
+def _params_not_default(ctx: Context) -> list:
+    """(field, value) of the params.* that differ from the library's defaults."""
+    import numpy as np
+
+    from quavjax.params import Params
+
+    default = Params()
+    out = []
+    for name, v in ctx.cfg["params"].items():
+        if not hasattr(default, name):
+            continue
+        a, d = np.asarray(v, float), np.asarray(getattr(default, name), float)
+        if a.shape != d.shape or not np.allclose(a, d, rtol=1e-12, atol=0, equal_nan=True):
+            out.append((name, _short(a)))
+    return out
+
+
 def _short(a) -> str:
     import numpy as np
 
@@ -516,6 +533,13 @@ def _claims(ctx: Context) -> Output:
     for k, default in (("model", "intermediary"), ("law", "scalar")):
         if ctx.cfg[k]["name"] != default:
             ctx.notes.append(f"The claims analysis runs its own fixed cases; `{k}={ctx.cfg[k]['name']}` did not apply to it.")
+    set_params = _params_not_default(ctx)
+    if set_params:  # its "paper's case" is paper_params(), whatever params.* say
+        ctx.notes.append("The claims analysis runs the paper's case (quavjax.paper_params()) and its own draws; "
+                         + ", ".join(f"`params.{k}={v}`" for k, v in set_params) + " did not apply to it.")
+    if ctx.cfg["reference"].get("kind", "helix") != "helix":
+        ctx.notes.append(f"The claims analysis runs the paper's helix; `reference={ctx.cfg['reference']['kind']}` "
+                         "did not apply to it.")
     kw = dict(n_samples=m["n_samples"], seed=m["seed"], t_final=it["t_final"], dt=it["dt"])
     kw.update(ctx.options("claims"))
     result = run_claims(**kw)

@@ -59,7 +59,8 @@ def section(result, outdir) -> Section:
         a2.set_title(f"{int(ok.sum())} samples (row 0: paper)", fontsize=9)
         figs.append(Figure(style.save(fig, outdir, "claims_amplitude.png"),
                            "Adaptive-parameter amplitude: psi_hat (which estimates ||Psi*||^2) against ||W_hat||_F "
-                           "(which estimates Psi*); psi_hat(0) = 0.6 while W_hat(0) = 0."))
+                           f"(which estimates Psi*); in the paper's-case run psi_hat(0) = {float(p['psi_hat'][0]):.3g} "
+                           f"and ||W_hat(0)||_F = {float(p['W_norm'][0]):.3g}."))
     act = r.activity
     if act is not None:
         fig, ax = style.figure("full")

@@ -41,7 +41,8 @@ def section(result: dict, outdir: str) -> Section:
             f"the horizon (peak {f['max_e1']:.3g} m)."
         )
     text = (f"One closed loop with the configured settings ({tag}; dt = {st['dt']:g} s over {st['t_final']:g} s, "
-            f"{st['dtype']}). The paper reproduction section, when present, runs its own fixed set of variants.")
+            f"{st['dtype']}). The paper reproduction section, when present, runs both laws on this case and its "
+            "model variants (intermediary, ideal attitude as printed and with Uz floored at 0).")
     data = {k: f.get(k) for k, _ in keys if k in f}
     data["diverged"] = diverged
     data["settings"] = st
