@@ -190,7 +190,8 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
     r_nf, row = _rate_row("non-finite", t["status"] == 2, level)
     rows.append(row)
     tables.append(Table(caption=f"Outcome rates with exact Clopper-Pearson {100 * level:g} % intervals "
-                                f"(one-sided when 0 or all samples count).",
+                                f"(one-sided when 0 or all samples count: then only the bound on the open side is "
+                                f"exact, and the switch makes the whole procedure not an exact two-sided one).",
                         columns=["outcome", "k/n", "rate", f"{100 * level:g} % CI", "interval"], rows=rows))
     verdicts.append(
         f"Tracking within {tol:g} m after t = {_fmt(settle)} s: "
