@@ -282,7 +282,7 @@ def check_value(name: str, value, *, where: str = "params", model=None, dt=None)
 def check_support(name: str, dist, where: str, *, model=None, dt=None) -> None:
     """ValueError when the support of a (validated) ``mc.spec.Dist`` leaves the field's range:
     fixed and choice values are checked one by one, an interval distribution by the ends of
-    what it can draw (``Dist.reach``: a normal's draws lie within 8.2 std of its mean; an
+    what it can draw (``Dist.reach``: a normal's draws lie within 8.3 std of its mean; an
     infinite end, as a truncnormal's without bound, is never drawn but means draws without bound)."""
     r = range_of(name)
     desc = r.describe(model=model, dt=dt)

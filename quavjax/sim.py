@@ -152,9 +152,9 @@ class Trajectory(NamedTuple):
 
 def steps_for(t_final: float, dt: float) -> int:
     """The step count for a horizon; t_final must be a whole number of steps (to 1e-9)."""
-    if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
+    if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
-    if not (isinstance(t_final, (int, float)) and math.isfinite(t_final) and t_final > 0):
+    if isinstance(t_final, bool) or not (isinstance(t_final, (int, float)) and math.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be a finite number > 0, got {t_final!r}")
     n = round(t_final / dt)
     if n < 1 or abs(n * dt - t_final) > 1e-9 * max(1.0, t_final):
@@ -272,6 +272,19 @@ def simulate(
     extra states is Trajectory.inner (Inner(plant=FullState, sensor=...), else None).
     Float dtype: float32, or float64 when jax_enable_x64 is on.
     """
+    n_steps, setup = check_simulate(params, t_final=t_final, dt=dt, save_every=save_every, model=model, law=law,
+                                    reference=reference, basis=basis, psi_star=psi_star, disturbance=disturbance)
+    return _simulate(
+        params.as_arrays(), setup,
+        dt=float(dt), n_save=n_steps // save_every, save_every=save_every,
+        model=model, law=law, compensated=bool(compensated),
+    )
+
+
+def check_simulate(params, *, t_final=20.0, dt=1e-3, save_every=10, model="intermediary", law="scalar",
+                   reference=None, basis=None, psi_star=0.0, disturbance="auto"):
+    """Every argument check of ``simulate``, nothing run: (n_steps, Setup), or ValueError naming
+    the argument (or ``params.<field>``), the value and the allowed range."""
     check_choice("model", model, plant.MODELS)
     check_choice("law", law, controller.LAWS)
     n_steps = steps_for(t_final, dt)
@@ -282,8 +295,4 @@ def simulate(
     # shapes only); the full model's and the disturbances' fields included
     check_params(params, where="params", model=model, dt=float(dt))
     spec = dist_mod.make_spec(disturbance, params, float(dt))
-    return _simulate(
-        params.as_arrays(), make_setup(reference, basis, psi_star, spec),
-        dt=float(dt), n_save=n_steps // save_every, save_every=save_every,
-        model=model, law=law, compensated=bool(compensated),
-    )
+    return n_steps, make_setup(reference, basis, psi_star, spec)

@@ -144,16 +144,22 @@ def _cli(args, env, cwd, timeout=180):
         ("integrator.dt=-0.01", "integrator.dt"),  # negative dt
         ("params.kappa2=0", "params.kappa2"),  # kappa <= 0
         ("uncertainty.fields.m.high=0.1", "uncertainty.fields.m"),  # empty range (low 0.4 > high 0.1)
+        ("params.kapa1=2", "did you mean 'params.kappa1'"),  # misspelled key
+        ("mc.out_dir=README.md/x", "mc.out_dir"),  # a folder under a regular file (OSError before)
+        ("mc.n_samples=1000000000000", "mc.n_samples"),  # more memory than the machine has (MemoryError before)
     ],
 )
 def test_cli_bad_input_one_message_no_report(override, key, cache_env, tmp_path):
+    (tmp_path / "README.md").write_text("a file")
     r = _cli([override, f"hydra.run.dir={tmp_path}/run"], cache_env, tmp_path, timeout=120)
-    assert r.returncode != 0
+    assert r.returncode == 2, r.stderr
     assert key in r.stderr, r.stderr
     assert "Traceback" not in r.stderr and "Traceback" not in r.stdout, r.stderr
-    assert len(r.stderr.strip().splitlines()) <= 8, r.stderr  # one message, not a wall
-    written = [f for _, _, fs in os.walk(tmp_path) for f in fs]
-    assert not {"report.html", "report.md", "summary.json"} & set(written), written
+    assert "HYDRA_FULL_ERROR" not in r.stderr, r.stderr
+    lines = [ln for ln in r.stderr.strip().splitlines() if "Warning" not in ln and not ln.startswith("  warnings")]
+    assert len(lines) <= 2, r.stderr  # one message, not a wall
+    written = [os.path.relpath(os.path.join(d, f), tmp_path) for d, _, fs in os.walk(tmp_path) for f in fs]
+    assert written == ["README.md"], written  # nothing written: no run folder, no .hydra, no log
 
 
 @pytest.fixture(scope="module")

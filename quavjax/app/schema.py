@@ -251,16 +251,30 @@ _INTEGRATOR_KEYS = {"integrator": "integrator.method", "compensated": "integrato
                     "tol": "integrator.tol", "noise": "params.noise_* or uncertainty.fields.noise_*"}
 
 
+def _int(key, v, low: int, *, nullable: bool = False, what: str = ""):
+    """An int >= low (or None when nullable), else ConfigError naming the key."""
+    if v is None and nullable:
+        return None
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        raise ConfigError(f"{key} must be an int >= {low}{' or null' if nullable else ''}{what}, got {v!r}")
+    return v
+
+
 def _check_basis(d: dict) -> dict:
     if d["kind"] not in ("diagonal", "grid"):
-        raise ConfigError(f"basis.kind must be 'diagonal' or 'grid', got {d['kind']!r}")
-    if not (d["width"] > 0 and math.isfinite(d["width"])):
-        raise ConfigError(f"basis.width must be a finite number > 0, got {d['width']}")
-    if not d["low"] <= d["high"]:
-        raise ConfigError(f"basis.low ({d['low']}) must be <= basis.high ({d['high']}): empty range")
-    if d["kind"] == "diagonal" and d["count"] < 1:
-        raise ConfigError(f"basis.count must be >= 1, got {d['count']}")
-    if d["kind"] == "grid" and not 1 <= d["per_axis"] <= 6:
+        raise ConfigError(f"basis.kind must be 'diagonal' or 'grid', got {d['kind']!r}"
+                          f"{did_you_mean(d['kind'], ('diagonal', 'grid'))}")
+    width, low, high = (_num(f"basis.{k}", d[k]) for k in ("width", "low", "high"))
+    if not (width > 0 and math.isfinite(width)):
+        raise ConfigError(f"basis.width must be a finite number > 0, got {width}")
+    for k, v in (("low", low), ("high", high)):
+        if not math.isfinite(v):
+            raise ConfigError(f"basis.{k} must be finite, got {v}")
+    if not low <= high:
+        raise ConfigError(f"basis.low ({low}) must be <= basis.high ({high}): empty range")
+    if d["kind"] == "diagonal":
+        _int("basis.count", d["count"], 1)
+    if d["kind"] == "grid" and not 1 <= _int("basis.per_axis", d["per_axis"], 1) <= 6:
         raise ConfigError(f"basis.per_axis must be in [1, 6] (per_axis**6 centres), got {d['per_axis']}")
     return d
 
@@ -275,28 +289,23 @@ def _check_reference(d: dict) -> dict:
 
 
 def _check_mc(d: dict) -> dict:
-    if d["n_samples"] < 1:
-        raise ConfigError(f"mc.n_samples must be >= 1, got {d['n_samples']}")
-    if d["seed"] < 0:
-        raise ConfigError(f"mc.seed must be >= 0, got {d['seed']}")
-    if d["chunk_size"] is not None and d["chunk_size"] < 1:
-        raise ConfigError(f"mc.chunk_size must be >= 1 or null, got {d['chunk_size']}")
-    if d["save_traces"] < 0:
-        raise ConfigError(f"mc.save_traces must be >= 0, got {d['save_traces']}")
-    if d["worst_traces"] < 0:
-        raise ConfigError(f"mc.worst_traces must be >= 0, got {d['worst_traces']}")
-    if d["check_accuracy"] < 0:
-        raise ConfigError(f"mc.check_accuracy must be >= 0 (samples checked), got {d['check_accuracy']}")
+    _int("mc.n_samples", d["n_samples"], 1)
+    _int("mc.seed", d["seed"], 0)
+    _int("mc.chunk_size", d["chunk_size"], 1, nullable=True)
+    _int("mc.save_traces", d["save_traces"], 0)
+    _int("mc.worst_traces", d["worst_traces"], 0)
+    _int("mc.check_accuracy", d["check_accuracy"], 0, what=" (samples checked)")
+    if d.get("out_dir") is not None and not isinstance(d["out_dir"], str):
+        raise ConfigError(f"mc.out_dir must be a folder name or null, got {d['out_dir']!r}")
     return d
 
 
 def _check_jax(d: dict) -> dict:
-    n = d["host_device_count"]
-    if n is not None and n < 1:
-        raise ConfigError(f"jax.host_device_count must be >= 1 or null, got {n}")
+    _int("jax.host_device_count", d["host_device_count"], 1, nullable=True)
     if d["platform"] not in (None, "cpu", "gpu", "cuda", "rocm", "tpu"):
         raise ConfigError(f"jax.platform must be one of cpu, gpu, cuda, rocm, tpu or null, got {d['platform']!r}")
-    if d["cache_min_compile_secs"] < 0:
+    secs = _num("jax.cache_min_compile_secs", d["cache_min_compile_secs"])
+    if not secs >= 0:
         raise ConfigError(f"jax.cache_min_compile_secs must be >= 0, got {d['cache_min_compile_secs']}")
     return d
 
