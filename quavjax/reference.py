@@ -217,10 +217,19 @@ def make_reference(spec=None):
     return cls(**{k: _f(v) for k, v in {**cls()._asdict(), **spec}.items()})
 
 
+_FINGERPRINT_T = (0.0, 0.7, 2.9, 13.1)  # times at which a callable reference is recorded
+
+
 def describe(ref) -> dict:
     """Plain-dict description of a reference (for metadata and reports)."""
-    if isinstance(ref, CallableReference):
-        return {"kind": "callable", "name": getattr(ref.fn, "__qualname__", type(ref.fn).__name__)}
+    if isinstance(ref, CallableReference):  # named, and told apart by its values (a resume key)
+        out = {"kind": "callable", "name": getattr(ref.fn, "__qualname__", type(ref.fn).__name__)}
+        try:
+            out["values"] = {str(t): [jnp.asarray(x).tolist() for x in ref(jnp.asarray(t, jnp.result_type(float)))]
+                             for t in _FINGERPRINT_T}
+        except Exception:  # a callable that only runs traced: never taken for another one
+            out["id"] = id(ref.fn)
+        return out
     name = {v: k for k, v in KINDS.items()}.get(type(ref), type(ref).__name__)
     fields = getattr(ref, "_asdict", lambda: {})()
     return {"kind": name, **{k: jnp.asarray(v).tolist() for k, v in fields.items()}}

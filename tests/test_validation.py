@@ -391,3 +391,18 @@ def test_command_refuses_in_one_line_and_writes_nothing(override, key, cache_env
     lines = [ln for ln in r.stderr.strip().splitlines() if "Warning" not in ln and not ln.startswith("  warnings")]
     assert len(lines) <= 2 and key in r.stderr and "Traceback" not in r.stderr + r.stdout, r.stderr
     assert os.listdir(tmp_path) == [], os.listdir(tmp_path)  # no outputs/, no .hydra, no log
+
+
+def test_a_lambda_reference_works_as_the_readme_promises():
+    """Any callable reference(t) -> (p_r, dp_r, ddp_r): the same trace as the equivalent dict."""
+    hover = q.make_reference({"kind": "hover", "point": [1, -1, 2]})
+    kw = dict(t_final=0.2, dt=DT, save_every=5)
+    a = q.simulate(q.paper_params(), reference=lambda t: hover(t), **kw)
+    b = q.simulate(q.paper_params(), reference={"kind": "hover", "point": [1, -1, 2]}, **kw)
+    np.testing.assert_array_equal(np.asarray(a.p), np.asarray(b.p))
+    from quavjax.reference import describe
+
+    step = q.make_reference({"kind": "step"})
+    d1, d2 = describe(q.make_reference(lambda t: step(t))), describe(q.make_reference(lambda t: step(t + 1.0)))
+    assert d1["kind"] == "callable" and d1 == describe(q.make_reference(lambda t: step(t)))  # resumable
+    assert d1 != d2  # two lambdas of one name, told apart by their values (the resume key)
