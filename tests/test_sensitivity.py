@@ -16,15 +16,97 @@ def ishigami(z, a=7.0, b=0.1):
     return np.sin(x[:, 0]) + a * np.sin(x[:, 1]) ** 2 + b * x[:, 2] ** 4 * np.sin(x[:, 0])
 
 
-def test_ishigami_indices_within_bootstrap_intervals():
-    # analytic (a = 7, b = 0.1): S1 = (0.3139, 0.4424, 0), ST = (0.5576, 0.4424, 0.2437)
-    S1 = np.array([0.3139, 0.4424, 0.0])
-    ST = np.array([0.5576, 0.4424, 0.2437])
-    r = sobol_indices(ishigami, 3, 4096, seed=0, n_boot=300, conf=0.99)
-    assert np.all((r.S1_lo <= S1) & (S1 <= r.S1_hi)), (r.S1_lo, r.S1, r.S1_hi)
-    assert np.all((r.ST_lo <= ST) & (ST <= r.ST_hi)), (r.ST_lo, r.ST, r.ST_hi)
+# analytic (a = 7, b = 0.1): S1 = (0.3139, 0.4424, 0), ST = (0.5576, 0.4424, 0.2437)
+_V1, _V2, _V13 = 0.5 * (1 + 0.1 * np.pi**4 / 5) ** 2, 49 / 8, 0.01 * np.pi**8 * (1 / 18 - 1 / 50)
+ISH_S1 = np.array([_V1, _V2, 0.0]) / (_V1 + _V2 + _V13)
+ISH_ST = np.array([_V1 + _V13, _V2, _V13]) / (_V1 + _V2 + _V13)
+
+G_A = np.array([0.0, 1.0, 4.5, 9.0, 99.0, 99.0])
+
+
+def gfun(z):
+    return np.prod((np.abs(4 * np.asarray(z) - 2) + G_A) / (1 + G_A), axis=1)
+
+
+_Vi = 1 / (3 * (1 + G_A) ** 2)
+G_S1 = _Vi / (np.prod(1 + _Vi) - 1)
+G_ST = np.array([_Vi[i] * np.prod(np.delete(1 + _Vi, i)) for i in range(6)]) / (np.prod(1 + _Vi) - 1)
+
+
+def test_analytic_constants():
+    np.testing.assert_allclose(ISH_S1, [0.3139, 0.4424, 0.0], atol=1e-4)
+    np.testing.assert_allclose(ISH_ST, [0.5576, 0.4424, 0.2437], atol=1e-4)
+    np.testing.assert_allclose(G_S1[:3], [0.7163, 0.1791, 0.0237], atol=1e-4)
+    np.testing.assert_allclose(G_ST[:3], [0.7873, 0.2422, 0.0343], atol=1e-4)
+
+
+@pytest.mark.parametrize("fun,d,S1,ST,replicates,tol", [
+    # tolerances: about 4x the RMSE over 300 seeds at N = 4096 (benchmarks/results/sobol_accuracy.md)
+    (ishigami, 3, ISH_S1, ISH_ST, 1, 0.012), (ishigami, 3, ISH_S1, ISH_ST, 8, 0.025),
+    (gfun, 6, G_S1, G_ST, 1, 0.006), (gfun, 6, G_S1, G_ST, 8, 0.015)])
+def test_analytic_indices_at_fixed_seed(fun, d, S1, ST, replicates, tol):
+    r = sobol_indices(fun, d, 4096, seed=3, replicates=replicates, n_boot=50)
+    np.testing.assert_allclose(r.S1, S1, atol=tol)
+    np.testing.assert_allclose(r.ST, ST, atol=tol)
+    assert r.n_runs == 4096 * (d + 2) and r.n_dropped == 0 and r.replicates == replicates
+    assert r.interval == ("replicates" if replicates > 1 else "bootstrap")
+    assert np.all((r.S1_lo <= r.S1) & (r.S1 <= r.S1_hi)) and np.all((r.ST_lo <= r.ST) & (r.ST <= r.ST_hi))
+
+
+@pytest.mark.parametrize("replicates", [1, 8])
+def test_error_shrinks_from_n_to_4n(replicates):
+    # RMSE over a few seeds (a single scramble can be unlucky): the scrambled-Sobol error falls
+    # faster than Monte Carlo's n^-1/2 (which would give 0.5 from n to 4n)
+    def err(n):
+        e = [np.concatenate([r.S1 - ISH_S1, r.ST - ISH_ST]) for r in
+             (sobol_indices(ishigami, 3, n, seed=s, replicates=replicates, n_boot=10) for s in range(6))]
+        return float(np.sqrt(np.mean(np.square(e))))
+
+    e1, e4 = err(1024), err(4096)
+    assert e4 < 0.5 * e1, (e1, e4)
+
+
+def test_replicate_interval_coverage():
+    # 60 independent designs of 256 rows (8 replicates) on the G-function: each of the 12
+    # nominal 95 % intervals holds the analytic index in about 95 % of them (the benchmark
+    # measures 500 designs). Fails for intervals that are too narrow (< 88 %) or that are as
+    # conservative as the row bootstrap on a Sobol net (which covers ~100 % here).
+    hits = []
+    for s in range(60):
+        r = sobol_indices(gfun, 6, 256, seed=1000 + s, replicates=8, conf=0.95)
+        hits.append(np.concatenate([(r.S1_lo <= G_S1) & (G_S1 <= r.S1_hi), (r.ST_lo <= G_ST) & (G_ST <= r.ST_hi)]))
+    cov = float(np.mean(hits))
+    assert 0.88 <= cov <= 0.985, cov
+
+
+def test_same_seed_same_indices():
+    a = sobol_indices(ishigami, 3, 512, seed=11)
+    b = sobol_indices(ishigami, 3, 512, seed=11)
+    c = sobol_indices(ishigami, 3, 512, seed=12)
+    for f in ("S1", "S1_lo", "S1_hi", "ST", "ST_lo", "ST_hi"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    assert not np.array_equal(a.S1, c.S1)
+    boot = [sobol_indices(ishigami, 3, 512, seed=11, replicates=1, n_boot=40) for _ in range(2)]
+    np.testing.assert_array_equal(boot[0].S1_lo, boot[1].S1_lo)
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="replicates"):
+        sobol_indices(ishigami, 3, 64, replicates=0)
+    with pytest.raises(ValueError, match="too few"):
+        sobol_indices(ishigami, 3, 8, replicates=8)
+    with pytest.raises(ValueError, match="interval"):
+        sobol_indices(ishigami, 3, 64, interval="normal")
+    with pytest.raises(ValueError, match="at least 2 replicates"):
+        sobol_indices(ishigami, 3, 64, replicates=1, interval="replicates")
+
+
+def test_ishigami_indices_within_intervals():
+    r = sobol_indices(ishigami, 3, 4096, seed=0, n_boot=300, conf=0.99, replicates=1)
+    assert np.all((r.S1_lo <= ISH_S1) & (ISH_S1 <= r.S1_hi)), (r.S1_lo, r.S1, r.S1_hi)
+    assert np.all((r.ST_lo <= ISH_ST) & (ISH_ST <= r.ST_hi)), (r.ST_lo, r.ST, r.ST_hi)
     assert np.all(r.S1_hi - r.S1_lo < 0.12) and np.all(r.ST_hi - r.ST_lo < 0.12)  # informative intervals
-    assert r.n_runs == 4096 * 5 and r.n_dropped == 0
+    assert r.n_runs == 4096 * 5 and r.n_dropped == 0 and r.n_boot == 300
 
 
 def test_additive_model_and_grouping():

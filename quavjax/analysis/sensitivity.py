@@ -1,16 +1,32 @@
 """Sensitivity: which uncertain quantity drives the metric.
 
-Global: first-order and total Sobol indices by the Saltelli design. Two independent uniform
-matrices A, B (n x d) on the unit cube of the box and, for each group i of factors, AB_i = A
-with the columns of group i taken from B; n (k + 2) runs for k groups, all through the vmapped
-objective. Estimators (Saltelli et al. 2010, Table 2):
+Global: first-order and total Sobol indices by the Saltelli design on a scrambled Sobol point
+set. Each of ``replicates`` independent randomisations draws n / replicates points of the
+2d-dimensional Sobol sequence (quavjax.mc.sampling.sobol_points: Joe-Kuo directions, linear
+matrix scramble plus digital shift, one seed per replicate from numpy's SeedSequence); its
+first d columns are A, its last d are B (as SALib's ``sample.sobol``), and for each group i
+of factors AB_i = A with the columns of group i taken from B: n (k + 2) runs for k groups, all
+through the vmapped objective. n / replicates a power of 2 keeps each replicate a (t, m, 2d)-net.
+Estimators (Saltelli et al. 2010, Table 2), pooled over all rows of all replicates:
     (f centred first on the mean of [f(A), f(B)], which keeps the first-order estimator's
     variance from growing with mean^2 / V)
     V    = Var([f(A), f(B)])
     S_i  = mean( f(B) (f(AB_i) - f(A)) ) / V                  (first order, Saltelli 2010)
     ST_i = mean( (f(A) - f(AB_i))^2 ) / (2 V)                  (total, Jansen 1999)
-Intervals: percentile bootstrap over the n rows (rows resampled jointly, NumPy generator seeded
-from ``seed``). Rows with a non-finite value anywhere are dropped and counted.
+Intervals (``interval``):
+    "replicates" (default; needs replicates >= 2): estimate +- t_{R-1, (1+conf)/2} se, se the
+        jackknife standard error over the R independent replicates (leave one replicate out,
+        re-pool). Randomised QMC replicates are i.i.d., so this is the textbook RQMC interval.
+    "bootstrap": percentile bootstrap over the rows (rows resampled jointly, NumPy generator
+        seeded from ``seed``). Rows of a Sobol net are not i.i.d.: this interval measures the
+        plain Monte Carlo spread and is far too wide for a smooth metric (over-covers).
+benchmarks/sobol_accuracy.py measures both (coverage over hundreds of scrambles on Ishigami
+and the Sobol G-function, analytic indices known) and the accuracy against SALib at equal
+cost; benchmarks/results/sobol_accuracy.md holds the numbers. The trade-off it shows: one
+replicate (a single net of n points) is the most accurate design (SALib's), R replicates of
+n / R points are less accurate by roughly R^(alpha - 1/2) for an RQMC error ~ n^-alpha but give
+intervals with their nominal coverage.
+Rows with a non-finite value anywhere are dropped and counted.
 
 Local: the gradient of the metric at the nominal point w.r.t. every finite Params entry (one
 reverse pass), normalised as the elasticity d log f / d log p = (p / f) df/dp (undefined where
@@ -28,11 +44,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..mc.sampling import sobol_points
 from ..params import VECTOR_FIELDS, Params, field_names, paper_params
 from ..sim import check_choice
 from . import objective as ob
 
 SENSITIVITY_METRICS = ob.METRICS + ("cost",)
+# independent scrambles behind sobol_indices by default: chosen from benchmarks/sobol_accuracy.py
+DEFAULT_REPLICATES = 8
 
 
 @dataclasses.dataclass
@@ -50,7 +69,11 @@ class SobolIndices:
     n_dropped: int
     n_runs: int
     conf: float
-    n_boot: int
+    n_boot: int  # bootstrap resamples behind the intervals (0: the intervals come from the replicates)
+    interval: str = "bootstrap"  # "replicates" (jackknife over replicates, Student t) or "bootstrap"
+    replicates: int = 1  # independent scrambled Sobol sets behind the estimate
+    S1_se: Optional[np.ndarray] = None  # standard errors (jackknife or bootstrap)
+    ST_se: Optional[np.ndarray] = None
 
     def table(self) -> dict:
         cols = ["factor", "S1", "S1_lo", "S1_hi", "ST", "ST_lo", "ST_hi"]
@@ -92,6 +115,7 @@ class SensitivityResult:
             metric=self.metric, box=self.box, config=self.config,
             sobol={n: dict(S1=num(s.S1[i]), S1_ci=[num(s.S1_lo[i]), num(s.S1_hi[i])], ST=num(s.ST[i]),
                            ST_ci=[num(s.ST_lo[i]), num(s.ST_hi[i])]) for i, n in enumerate(s.names)},
+            sobol_interval=s.interval, sobol_replicates=s.replicates,
             sobol_n=s.n, sobol_runs=s.n_runs, sobol_dropped=s.n_dropped, variance=num(s.variance), mean=num(s.mean),
             local_value=num(loc.value),
             local={n: dict(nominal=num(p), derivative=num(g), elasticity=num(e))
@@ -99,60 +123,124 @@ class SensitivityResult:
         )
 
 
-def saltelli_design(n: int, d: int, groups: Sequence[Sequence[int]], seed: int):
-    """A (n, d), B (n, d) uniform on [0, 1]^d and AB (k, n, d) for the k groups."""
-    ka, kb = jax.random.split(jax.random.PRNGKey(seed))
-    A = np.asarray(jax.random.uniform(ka, (n, d)), dtype=float)
-    B = np.asarray(jax.random.uniform(kb, (n, d)), dtype=float)
-    AB = np.repeat(A[None], len(groups), axis=0)
-    for i, g in enumerate(groups):
-        AB[i][:, list(g)] = B[:, list(g)]
+def saltelli_design(n: int, d: int, groups: Sequence[Sequence[int]], seed: int, replicates: int = 1):
+    """A (n, d), B (n, d) on [0, 1)^d and AB (k, n, d) for the k groups, from ``replicates``
+    independent scrambled Sobol point sets of 2d dimensions stacked row-wise (sizes as
+    numpy.array_split gives them: n / replicates each where it divides)."""
+    A, B, AB, _ = _design(n, d, groups, seed, replicates)
     return A, B, AB
 
 
-def _estimate(fA, fB, fAB):
-    # centre on the sample mean first: the estimators are shift-invariant in expectation, but
-    # their variance grows with mean^2 / V (a metric with a large mean and small spread)
-    mu = np.mean(np.concatenate([fA, fB], axis=-1), axis=-1)[..., None]
-    fA, fB, fAB = fA - mu, fB - mu, fAB - mu[..., None]
-    V = np.var(np.concatenate([fA, fB], axis=-1), axis=-1)
-    S1 = np.mean(fB[..., None, :] * (fAB - fA[..., None, :]), axis=-1) / V[..., None]
-    ST = 0.5 * np.mean((fA[..., None, :] - fAB) ** 2, axis=-1) / V[..., None]
-    return S1, ST, V
+def replicate_seeds(seed: int, replicates: int) -> list:
+    """The scramble seed of each replicate: independent streams of numpy's SeedSequence(seed)."""
+    return [int(x) for x in np.random.SeedSequence(int(seed)).generate_state(int(replicates), dtype=np.uint32)]
+
+
+def _design(n, d, groups, seed, replicates):
+    sizes = [len(c) for c in np.array_split(np.arange(n), replicates)]
+    u = np.concatenate([sobol_points(m, 2 * d, s) for m, s in zip(sizes, replicate_seeds(seed, replicates))])
+    A, B = u[:, :d], u[:, d:]
+    AB = np.repeat(A[None], len(groups), axis=0)
+    for i, g in enumerate(groups):
+        AB[i][:, list(g)] = B[:, list(g)]
+    rep = np.repeat(np.arange(replicates), sizes)
+    return A, B, AB, rep
+
+
+def _estimate(fA, fB, fAB, W):
+    """S1 (m, k), ST (m, k), V (m,) for m row-weight vectors W (m, n) (ones: the plain estimate;
+    bootstrap counts; leave-one-replicate-out masks). Every weighted mean is linear in W, so the
+    m estimates are a few matrix products. The centring on the weighted mean of [f(A), f(B)]
+    is done inside: S1's numerator is mean(f(B) (f(AB) - f(A))) - mu mean(f(AB) - f(A))."""
+    # subtract a fixed centre first so the sums below do not lose digits to a large mean
+    c = 0.5 * (np.mean(fA) + np.mean(fB))
+    fA, fB, fAB = fA - c, fB - c, fAB - c
+    sw = W.sum(axis=1)
+    mu = (W @ (fA + fB)) / (2 * sw)
+    V = (W @ (fA**2 + fB**2)) / (2 * sw) - mu**2
+    D = fAB - fA  # (k, n)
+    num1 = ((fB * D) @ W.T).T / sw[:, None] - mu[:, None] * (D @ W.T).T / sw[:, None]
+    numT = 0.5 * ((D**2) @ W.T).T / sw[:, None]
+    return num1 / V[:, None], numT / V[:, None], V
+
+
+def _student_t_quantile(p: float, dof: int) -> float:
+    from scipy.stats import t
+
+    return float(t.ppf(p, dof))
+
+
+INTERVALS = ("auto", "replicates", "bootstrap")
 
 
 def sobol_from_values(fA, fB, fAB, names, *, n_boot: int = 200, conf: float = 0.95, seed: int = 0,
-                      n_runs: Optional[int] = None) -> SobolIndices:
-    """Sobol indices with bootstrap intervals from evaluations fA (n,), fB (n,), fAB (k, n)."""
+                      n_runs: Optional[int] = None, replicate=None, interval: str = "auto") -> SobolIndices:
+    """Sobol indices with intervals from evaluations fA (n,), fB (n,), fAB (k, n).
+
+    replicate: (n,) integer label of the independent randomisation each row belongs to (None:
+    one). interval: "replicates" (jackknife over replicates, Student t), "bootstrap" (percentile
+    over rows), "auto" (replicates where there are at least 2, else bootstrap)."""
+    check_choice("interval", interval, INTERVALS)
     fA, fB, fAB = np.asarray(fA, float), np.asarray(fB, float), np.asarray(fAB, float)
+    rep = np.zeros(fA.shape[0], dtype=np.int64) if replicate is None else np.asarray(replicate, dtype=np.int64)
     ok = np.isfinite(fA) & np.isfinite(fB) & np.all(np.isfinite(fAB), axis=0)
     n_drop = int((~ok).sum())
-    fA, fB, fAB = fA[ok], fB[ok], fAB[:, ok]
+    fA, fB, fAB, rep = fA[ok], fB[ok], fAB[:, ok], rep[ok]
     n = fA.shape[0]
     if n < 4:
         raise ValueError(f"only {n} finite rows: too few for Sobol indices (dropped {n_drop})")
-    S1, ST, V = _estimate(fA, fB, fAB)
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n, size=(n_boot, n))
-    bS1, bST, _ = _estimate(fA[idx], fB[idx], fAB[:, idx].transpose(1, 0, 2))
-    q = [(1 - conf) / 2 * 100, (1 + conf) / 2 * 100]
-    s1lo, s1hi = np.percentile(bS1, q, axis=0)
-    stlo, sthi = np.percentile(bST, q, axis=0)
-    return SobolIndices(tuple(names), S1, s1lo, s1hi, ST, stlo, sthi, float(V), float(np.mean(fA)),
+    labels = np.unique(rep)
+    R = labels.size
+    if interval == "auto":
+        interval = "replicates" if R >= 2 else "bootstrap"
+    if interval == "replicates" and R < 2:
+        raise ValueError("interval='replicates' needs at least 2 replicates with finite rows")
+    S1, ST, V = _estimate(fA, fB, fAB, np.ones((1, n)))
+    S1, ST, V = S1[0], ST[0], float(V[0])
+    if interval == "replicates":
+        W = (rep[None, :] != labels[:, None]).astype(float)  # leave one replicate out
+        jS1, jST, _ = _estimate(fA, fB, fAB, W)
+        f = (R - 1) / R
+        se1 = np.sqrt(f * np.sum((jS1 - jS1.mean(0)) ** 2, axis=0))
+        seT = np.sqrt(f * np.sum((jST - jST.mean(0)) ** 2, axis=0))
+        z = _student_t_quantile((1 + conf) / 2, R - 1)
+        s1lo, s1hi, stlo, sthi = S1 - z * se1, S1 + z * se1, ST - z * seT, ST + z * seT
+        n_boot_used = 0
+    else:
+        rng = np.random.default_rng(seed)
+        idx = rng.integers(0, n, size=(n_boot, n))
+        W = np.bincount((idx + n * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * n)
+        W = W.reshape(n_boot, n).astype(float)  # resample counts of each row
+        bS1, bST, _ = _estimate(fA, fB, fAB, W)
+        q = [(1 - conf) / 2 * 100, (1 + conf) / 2 * 100]
+        s1lo, s1hi = np.percentile(bS1, q, axis=0)
+        stlo, sthi = np.percentile(bST, q, axis=0)
+        se1, seT = bS1.std(axis=0, ddof=1), bST.std(axis=0, ddof=1)
+        n_boot_used = int(n_boot)
+    return SobolIndices(tuple(names), S1, s1lo, s1hi, ST, stlo, sthi, V, float(np.mean(fA)),
                         n, n_drop, int(n_runs if n_runs is not None else (fAB.shape[0] + 2) * (n + n_drop)),
-                        conf, n_boot)
+                        conf, n_boot_used, interval=interval, replicates=int(R), S1_se=se1, ST_se=seT)
 
 
 def sobol_indices(fun: Callable, d: int, n: int, *, groups=None, names=None, seed: int = 0,
-                  n_boot: int = 200, conf: float = 0.95) -> SobolIndices:
-    """Sobol indices of fun: (m, d) unit-cube points -> (m,) values, by the Saltelli design."""
+                  n_boot: int = 200, conf: float = 0.95, replicates: int = DEFAULT_REPLICATES,
+                  interval: str = "auto") -> SobolIndices:
+    """Sobol indices of fun: (m, d) unit-cube points -> (m,) values, by the Saltelli design on
+    ``replicates`` independent scrambled Sobol sets of n / replicates rows each (n rows in all,
+    n (k + 2) runs). See the module docstring for the estimators and the intervals."""
+    check_choice("interval", interval, INTERVALS)
+    if isinstance(replicates, bool) or not isinstance(replicates, (int, np.integer)) or replicates < 1:
+        raise ValueError(f"replicates must be an integer >= 1, got {replicates!r}")
+    if n < 2 * replicates:
+        raise ValueError(f"n = {n} rows is too few for {replicates} replicates (at least 2 rows each)")
     groups = [(j,) for j in range(d)] if groups is None else [tuple(g) for g in groups]
     names = [f"x{j}" for j in range(d)] if names is None else list(names)
-    A, B, AB = saltelli_design(n, d, groups, seed)
+    A, B, AB, rep = _design(n, d, groups, seed, int(replicates))
     k = len(groups)
     vals = np.asarray(fun(np.concatenate([A, B, AB.reshape(k * n, d)])), float)
     fA, fB, fAB = vals[:n], vals[n:2 * n], vals[2 * n:].reshape(k, n)
-    return sobol_from_values(fA, fB, fAB, names, n_boot=n_boot, conf=conf, seed=seed + 1, n_runs=vals.size)
+    return sobol_from_values(fA, fB, fAB, names, n_boot=n_boot, conf=conf, seed=seed + 1, n_runs=vals.size,
+                             replicate=rep, interval=interval)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
@@ -190,6 +278,8 @@ def run_sensitivity(
     seed: int = 0,
     n_boot: int = 200,
     conf: float = 0.95,
+    replicates: int = DEFAULT_REPLICATES,
+    interval: str = "auto",
     per_axis: bool = False,
     t_final: float = 5.0,
     dt: float = 1e-2,
@@ -204,9 +294,12 @@ def run_sensitivity(
     local_fields: Optional[Sequence[str]] = None,
     chunk: int = 1024,
 ) -> SensitivityResult:
-    """Sobol indices (first order, total, bootstrap intervals) of `metric` over `box`
+    """Sobol indices (first order, total, with intervals) of `metric` over `box`
     (default: K in [0, 1]^3, m in [0.4, 0.6], wind in [-1, 1]^3 m/s^2, v0 in [0, 1]^3), grouped
-    per field (per_axis=False) or per factor, plus local elasticities at `base` (the paper's point)."""
+    per field (per_axis=False) or per factor, plus local elasticities at `base` (the paper's point).
+    n rows in all, split over `replicates` independent scrambled Sobol sets (n / replicates a
+    power of 2 keeps each a net); interval "auto" = Student-t over the replicates (jackknife)
+    where replicates >= 2, percentile bootstrap over rows (n_boot resamples) where 1."""
     check_choice("metric", metric, SENSITIVITY_METRICS)
     for name, v, lo in (("n", n, 4), ("n_boot", n_boot, 10), ("chunk", chunk, 1)):
         if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
@@ -215,6 +308,11 @@ def run_sensitivity(
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     if not (0 < conf < 1):
         raise ValueError(f"conf must be in (0, 1), got {conf!r}")
+    if isinstance(replicates, bool) or not isinstance(replicates, (int, np.integer)) or replicates < 1:
+        raise ValueError(f"replicates must be an integer >= 1, got {replicates!r}")
+    if n < 2 * replicates:
+        raise ValueError(f"n = {n} rows is too few for {replicates} replicates (at least 2 rows each)")
+    check_choice("interval", interval, INTERVALS)
     if local_fields is not None:
         bad = [f for f in local_fields if f not in field_names()]
         if bad:
@@ -229,10 +327,11 @@ def run_sensitivity(
     groups = bx.groups(per_axis)
     fun = lambda z: ob.evaluate_unit(z, bx, base, ctx, w, cfg, metric, chunk=chunk)  # noqa: E731
     sob = sobol_indices(fun, bx.dim, n, groups=[g for _, g in groups], names=[g for g, _ in groups],
-                        seed=seed, n_boot=n_boot, conf=conf)
+                        seed=seed, n_boot=n_boot, conf=conf, replicates=replicates, interval=interval)
     loc = local_sensitivity(base, ctx, cfg, metric, w, local_fields)
     config = dict(disturbance=None if dspec is None else {k: getattr(dspec, k) for k in ("n_gust", "noise", "delay")},
-                  metric=metric, n=n, seed=seed, n_boot=n_boot, conf=conf, per_axis=per_axis,
+                  metric=metric, n=n, seed=seed, n_boot=n_boot, conf=conf,
+                  replicates=replicates, interval=sob.interval, per_axis=per_axis,
                   t_final=t_final, dt=dt, model=model, law=law, psi_star=psi_star, sup_eps=sup_eps,
                   weights=dict(zip(ob.CostWeights._fields, map(float, w))))
     return SensitivityResult(metric, bx.to_dict(), sob, loc, config)
