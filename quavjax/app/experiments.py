@@ -101,7 +101,7 @@ def check(cfg: dict) -> None:
         if fixed:
             ok = sorted(a for a, v in ANALYSES.items() if v.adaptive)
             raise ConfigError(
-                f"integrator.method={method} is run by the Monte Carlo analysis ({', '.join(ok)}) only; this "
+                f"integrator.method={method} is supported by the Monte Carlo run ({', '.join(ok)}) only; this "
                 f"experiment also runs {', '.join(fixed)} (fixed-step RK4): use integrator=rk4, or analyses=[{ok[0]}]"
             )
     for name, opts in (cfg.get("analysis") or {}).items():
