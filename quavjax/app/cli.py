@@ -55,6 +55,10 @@ def run_experiment(cfg, outdir: str, *, meta: Optional[dict] = None) -> dict:
     except OSError as e:
         raise schema.ConfigError(f"hydra.run.dir: cannot create the output folder {outdir} ({e.strerror or e})") from None
     jax_info = env.configure(c["jax"], c["precision"])
+    if set(c["analyses"]) & set(MC_ANALYSES):
+        n, steps = c["mc"]["n_samples"], c["integrator"]["n_steps"]
+        log.info("run size: %d samples x %d steps = %.3g sample-steps (at about 2e7 sample-steps/s on 2 CPU cores, "
+                 "about %.3g s per pass)", n, steps, n * steps, n * steps / 2e7)
 
     before = set(_listing(outdir))
     try:
