@@ -41,8 +41,9 @@ def test_analytic_constants():
 
 
 @pytest.mark.parametrize("fun,d,S1,ST,replicates,tol", [
-    # tolerances: about 4x the RMSE over 300 seeds at N = 4096 (benchmarks/results/sobol_accuracy.md)
-    (ishigami, 3, ISH_S1, ISH_ST, 1, 0.012), (ishigami, 3, ISH_S1, ISH_ST, 8, 0.025),
+    # tolerances: 2.2-2.6x the largest per-index RMSE over 100 seeds at N = 4096 (0.0045 and 0.018
+    # on Ishigami with 1 and 8 replicates, 0.0026 and 0.0061 on the G-function); seed 3 is typical
+    (ishigami, 3, ISH_S1, ISH_ST, 1, 0.012), (ishigami, 3, ISH_S1, ISH_ST, 8, 0.04),
     (gfun, 6, G_S1, G_ST, 1, 0.006), (gfun, 6, G_S1, G_ST, 8, 0.015)])
 def test_analytic_indices_at_fixed_seed(fun, d, S1, ST, replicates, tol):
     r = sobol_indices(fun, d, 4096, seed=3, replicates=replicates, n_boot=50)
@@ -67,16 +68,16 @@ def test_error_shrinks_from_n_to_4n(replicates):
 
 
 def test_replicate_interval_coverage():
-    # 60 independent designs of 256 rows (8 replicates) on the G-function: each of the 12
-    # nominal 95 % intervals holds the analytic index in about 95 % of them (the benchmark
-    # measures 500 designs). Fails for intervals that are too narrow (< 88 %) or that are as
-    # conservative as the row bootstrap on a Sobol net (which covers ~100 % here).
+    # 80 independent designs of 1024 rows (8 replicates of 128) on Ishigami: each of the 6
+    # nominal 95 % intervals holds the analytic index in about 95 % of them (measured 0.958 here;
+    # the benchmark measures 500 designs). Fails for intervals that are too narrow (< 90 %) and
+    # for ones as conservative as the row bootstrap on a Sobol net (1.000 on these 80 designs).
     hits = []
-    for s in range(60):
-        r = sobol_indices(gfun, 6, 256, seed=1000 + s, replicates=8, conf=0.95)
-        hits.append(np.concatenate([(r.S1_lo <= G_S1) & (G_S1 <= r.S1_hi), (r.ST_lo <= G_ST) & (G_ST <= r.ST_hi)]))
+    for s in range(80):
+        r = sobol_indices(ishigami, 3, 1024, seed=1000 + s, replicates=8, conf=0.95)
+        hits.append(np.concatenate([(r.S1_lo <= ISH_S1) & (ISH_S1 <= r.S1_hi), (r.ST_lo <= ISH_ST) & (ISH_ST <= r.ST_hi)]))
     cov = float(np.mean(hits))
-    assert 0.88 <= cov <= 0.985, cov
+    assert 0.90 <= cov <= 0.99, cov
 
 
 def test_same_seed_same_indices():
