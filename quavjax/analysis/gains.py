@@ -16,8 +16,27 @@ quavjax.mc.simulate_batch and classifies each run:
   tracks    ultimate ||e1|| (max over t >= (1 - tail) t_final) <= track_tol
   bounded   finite and ultimate ||e1|| <= diverge_e1, but not tracking
   diverged  non-finite / blow-up (engine status != 0), or ultimate ||e1|| > diverge_e1, or
-            growing: the tail's max ||e1|| exceeds `growth` times the max over the window
-            before it ([1 - 2 tail, 1 - tail) t_final) and track_tol
+            perturbations grow: growth_rate > rate_tol (below), or
+            drifting: the tail's max ||e1|| exceeds `growth` times the max over the window
+            before it ([1 - 2 tail, 1 - tail) t_final) and track_tol while growth_rate >= -rate_tol
+            (a loop whose linearisation decays is rising toward its offset, not growing)
+The growth test (issue 13): growth_rate = (1/tau) log rho(Phi(T, t0)), the spectral radius of
+the tangent propagator of the integrator's step over [t0, T], t0 = rate_start T, tau = T - t0,
+propagated by jvps of the step in the same scan (quavjax.mc.metrics.GrowthRate). It does not see
+offsets (the gravity offset, the reference): only how perturbations grow. Limits:
+- linear loop (NN off, intermediary): growth_rate is max Re lambda of the RK4 map, i.e. of the
+  loop to O(|lambda|^5 dt^4), for any window: measured |growth_rate - max Re lambda| <= 4e-6 1/s
+  in float32 from tau = 1 s to 15 s (benchmarks/growth_verdict.py), so rate_tol = 1e-4 1/s
+  separates every draw with max Re lambda > 1e-4 from every one below -1e-4; a draw inside
+  +-1e-4 1/s (e-folding time >= 1e4 s) is beyond what the verdict claims to resolve.
+- nonlinear loop (NN active, attitude models, limits): the rate is of the trajectory's own
+  linearisation over the window; it tends to an attracting equilibrium's max Re lambda once the
+  run sits near it, with an error of order log(transient gain) / tau while the run is still
+  travelling; a bounded orbit that is not an equilibrium (a limit cycle) has a neutral direction
+  and sits at rate ~ 0 +- O(1/tau). Polynomial growth (a fall at terminal speed) has rate ~ 0:
+  the size tests above catch it within the horizon, nothing catches it beyond.
+growth_rate_norm (the finite-time Lyapunov exponent, (1/tau) log ||Phi||_2) is kept in the table:
+>= growth_rate, biased upward by transient (non-normal) amplification, log(cond) / tau.
 Default track_tol = 1 m: with gains of order 1 the steady z-offset g/(kappa1 kappa2) of the
 gravity term the NN barely cancels (docs/equations.md) is itself about 1 m; the table keeps
 ultimate ||e1|| / (g/(kappa1 kappa2)) for that comparison.
@@ -156,9 +175,11 @@ class GainResult:
         if d.any():
             T = self.config["t_final"]
             fell = d & (t["time_uz_nonpos"] >= 0.5 * T)
+            size = (t["status"] != 0) | ~(t["ultimate_e1"] <= self.config["diverge_e1"])
             v.append(f"[{self.name}] of the {int(d.sum())} diverged runs, {int(fell.sum())} requested Uz <= 0 "
-                     f"(no upward thrust) for more than half the run; {int((d & t['growing']).sum())} were "
-                     "flagged by growth rather than by size")
+                     f"(no upward thrust) for more than half the run; {int((d & ~size & t['rate_grows']).sum())} "
+                     f"were flagged by the growth rate of perturbations (> {self.config['rate_tol']:g} 1/s) and "
+                     f"{int((d & ~size & ~t['rate_grows'] & t['growing']).sum())} by drift rather than by size")
         dis = (t["linear_stable"] != (cls != "diverged"))
         v.append(f"[{self.name}] the linear PD test (k2 + K/m > 0) disagrees with the simulation in "
                  f"{int(dis.sum())}/{self.n} runs ({int((dis & t['linear_stable']).sum())} predicted stable but "
@@ -208,9 +229,12 @@ def run_gain_conditions(
     diverge_e1: float = 1e3,
     growth: float = 2.0,
     tail: float = 0.25,
+    rate_tol: float = 1e-4,
+    rate_start: float = 0.5,
     level: float = 0.95,
     name: Optional[str] = None,
     chunk_size: Optional[int] = None,
+    draws: Optional[dict] = None,
 ) -> GainResult:
     """Sample gains across and below Theorem 1's region and classify each run (module doc).
 
@@ -218,9 +242,14 @@ def run_gain_conditions(
     K_i ~ U(K_range) per axis, m ~ U(mass_range), p0 = base p0 + U(-p0_spread, p0_spread)^3,
     v0 likewise. thrust_to_weight: thrust_max = ratio * m * g (ideal_attitude only; inf = none);
     tilt_max [rad]. Everything else from `base` (default: the paper's values).
+    draws: optional dict replacing some of these draws by given values (kappa1, kappa2, m: shape
+    (n,); K, p0, v0: (n, 3)), e.g. to re-run one reported draw; the others are drawn as without it.
+    rate_tol [1/s], rate_start: the growth test (module doc): diverged if the growth rate of
+    perturbations over [rate_start t_final, t_final] exceeds rate_tol.
     """
     from ..mc.engine import simulate_batch
-    from ..mc.metrics import FinalE1, MaxAdapt, MaxE1, MaxNN, TimeUzNonpos, UltimateE1
+    from .. import disturbance as dist_mod
+    from ..mc.metrics import FinalE1, GrowthRate, MaxAdapt, MaxE1, MaxNN, TimeUzNonpos, UltimateE1
 
     if not (isinstance(n, int) and n >= 1):
         raise ValueError(f"n must be an int >= 1, got {n!r}")
@@ -243,6 +272,10 @@ def run_gain_conditions(
         raise ValueError(f"tail must lie in (0, 0.5), got {tail}")
     if not (growth > 1):
         raise ValueError(f"growth must be > 1, got {growth}")
+    if not (rate_tol >= 0 and math.isfinite(rate_tol)):
+        raise ValueError(f"rate_tol must be finite and >= 0, got {rate_tol}")
+    if not (0 <= rate_start < 1):
+        raise ValueError(f"rate_start must lie in [0, 1), got {rate_start}")
 
     rng = np.random.default_rng(seed)
     k1 = rng.uniform(*k1r, n)
@@ -252,20 +285,45 @@ def run_gain_conditions(
     base = (base or paper_params())
     p0 = np.asarray(base.p0, float) + rng.uniform(-p0_spread, p0_spread, (n, 3))
     v0 = np.asarray(base.v0, float) + rng.uniform(-v0_spread, v0_spread, (n, 3))
+    if draws:
+        given = dict(kappa1=k1, kappa2=k2, K=K, m=m, p0=p0, v0=v0)
+        for key, val in draws.items():
+            if key not in given:
+                raise ValueError(f"draws: unknown key {key!r}; known: {sorted(given)}")
+            val = np.asarray(val, float)
+            if val.shape != given[key].shape:
+                raise ValueError(f"draws[{key!r}] must have shape {given[key].shape}, got {val.shape}")
+            given[key] = val
+        k1, k2, K, m, p0, v0 = (given[k] for k in ("kappa1", "kappa2", "K", "m", "p0", "v0"))
     g = float(np.asarray(base.g))
     pb = broadcast_batch(base, n)
     pb = pb.replace(kappa1=k1, kappa2=k2, K=K, m=m, p0=p0, v0=v0,
                     thrust_max=np.full(n, thrust_to_weight) * m * g, tilt_max=np.full(n, float(tilt_max)))
+    # the growth metric steps the engine's own closed loop: same reference, basis, disturbance
+    spec = dist_mod.spec_for(pb, dt)
+    rate_metric = GrowthRate.for_run(model=model, law=law, reference=reference, basis=basis, disturbance=spec,
+                                     start_frac=rate_start)
     res = simulate_batch(pb, t_final=t_final, dt=dt, model=model, law=law, reference=reference, basis=basis,
+                         disturbance=spec,
                          metrics=[MaxE1(), FinalE1(), UltimateE1(fraction=tail), MaxAdapt(), MaxNN(), TimeUzNonpos(),
-                                  WindowMaxE1(1.0 - 2.0 * tail, 1.0 - tail)],
+                                  WindowMaxE1(1.0 - 2.0 * tail, 1.0 - tail), rate_metric],
                          progress=False, chunk_size=chunk_size)
     t = res.table
     status = np.asarray(t["status"])
     ult = np.asarray(t["ultimate_e1"], float)
     win = np.asarray(t["e1_window_max"], float)
-    growing = (ult > growth * win) & (ult > track_tol)
-    diverged = (status != 0) | ~np.isfinite(ult) | (ult > diverge_e1) | growing
+    rate = np.asarray(t["growth_rate"], float)
+    mism = np.asarray(t["growth_step_mismatch"], float)
+    # another model / law / setup shows as O(dt) relative differences; rounding and XLA's fusion
+    # choices as 1e-9 (float64) .. 1e-5 (float32)
+    if np.any((status == 0) & ~(mism <= 1e-4)):
+        raise RuntimeError(f"run_gain_conditions: the growth metric's step disagrees with the engine's "
+                           f"(max relative mismatch {np.nanmax(mism):.3g}); its rate would be of another loop")
+    rate_grows = (status == 0) & (rate > rate_tol)
+    # the 2x size test only where the linearisation along the run does not decay (a drift, a
+    # fall: rate ~ 0); a decaying loop that rises toward its offset is not growing
+    growing = (ult > growth * win) & (ult > track_tol) & ~(rate < -rate_tol)
+    diverged = (status != 0) | ~np.isfinite(ult) | (ult > diverge_e1) | growing | rate_grows
     tracks = ~diverged & (ult <= track_tol)
     cls = np.where(diverged, "diverged", np.where(tracks, "tracks", "bounded"))
     table = dict(kappa1=k1, kappa2=k2, K=K, m=m, p0=p0, v0=v0, cls=cls, status=status,
@@ -274,12 +332,15 @@ def run_gain_conditions(
                  time_uz_nonpos=np.asarray(t["time_uz_nonpos"], float),
                  linear_stable=linear_prediction(k1, k2, K, m),
                  z_offset_pred=g / (k1 * k2), ult_over_offset=ult / (g / (k1 * k2)),
-                 e1_window_max=win, growing=growing)
+                 e1_window_max=win, growing=growing, growth_rate=rate,
+                 growth_rate_norm=np.asarray(t["growth_rate_norm"], float),
+                 growth_window=np.asarray(t["growth_window"], float), rate_grows=rate_grows)
     config = dict(n=n, seed=seed, kappa1_range=k1r, kappa2_range=k2r, K_range=Kr, mass_range=mr,
                   p0_spread=p0_spread, v0_spread=v0_spread, model=model, law=law,
                   thrust_to_weight=thrust_to_weight if math.isfinite(thrust_to_weight) else "inf",
                   tilt_max=tilt_max if math.isfinite(tilt_max) else "inf", t_final=t_final, dt=dt,
-                  track_tol=track_tol, diverge_e1=diverge_e1, growth=growth, tail=tail, level=level)
+                  track_tol=track_tol, diverge_e1=diverge_e1, growth=growth, tail=tail, rate_tol=rate_tol,
+                  rate_start=rate_start, level=level)
     nm = name or (f"{model}, K in [{Kr[0]:g}, {Kr[1]:g}]"
                   + (f", T/W {thrust_to_weight:g}" if math.isfinite(thrust_to_weight) else "")
                   + (f", tilt <= {tilt_max:.2g} rad" if math.isfinite(tilt_max) else ""))

@@ -32,7 +32,10 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar, NamedTuple, Optional, Protocol, runtime_checkable
 
+import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from ..sim import Signals, State
 
@@ -352,3 +355,149 @@ def resolve(metrics) -> tuple:
     if dup:
         raise ValueError(f"metrics: duplicate metric name(s) {dup}")
     return tuple(out)
+
+
+# --- growth rate of perturbations (opt-in: needs the run's closed loop) ------------------------
+
+
+def _log_spectral_radius(M, squarings: int = 48):
+    """log rho(M) by repeated squaring with renormalisation: log ||M^(2^j)||_F / 2^j, j = squarings
+    (converges to log rho from above by log(cond) / 2^j: exact to rounding at j = 48). -inf if M
+    is nilpotent to rounding."""
+    tiny = jnp.finfo(M.dtype).tiny
+
+    def body(carry, _):
+        P, r, w = carry
+        Q = P @ P
+        n = jnp.sqrt(jnp.sum(Q * Q))
+        ok = n > tiny
+        r = r + w * jnp.log(jnp.maximum(n, tiny))
+        return (jnp.where(ok, Q / jnp.maximum(n, tiny), Q), jnp.where(ok, r, -jnp.inf), 0.5 * w), None
+
+    n0 = jnp.sqrt(jnp.sum(M * M))
+    P0 = M / jnp.maximum(n0, tiny)
+    r0 = jnp.where(n0 > tiny, jnp.log(jnp.maximum(n0, tiny)), -jnp.inf)
+    # s_j = log ||M^(2^j)|| = 2 s_(j-1) + log ||P_(j-1)^2||; r_j = s_j / 2^j accumulates w = 2^-j
+    (_, r, _), _ = jax.lax.scan(body, (P0, r0, jnp.asarray(0.5, M.dtype)), None, length=squarings)
+    return r
+
+
+class GrowthRate:
+    """Growth rate of perturbations of the closed loop [1/s], offset-free (opt-in: it needs the
+    run's model, law and Setup, so build it with ``GrowthRate.for_run``; not in REGISTRY).
+
+    Along the run, the tangent propagator Phi(t, t0) of the integrator's one-step map (RK4 of
+    step dt of ``sim.signals_and_rate``; jax.linearize of the step at each state, applied to
+    every column of a full tangent basis, so d = state size jvps per step) is carried from
+    t0 = start_frac * t_final (Phi(t0, t0) = I) with a scalar renormalisation every step
+    (Phi = M exp(log_scale), ||M||_F = 1), in the same scan as the other metrics. Outputs:
+
+      growth_rate       (1/tau) log rho(Phi(T, t0)), tau = T - t0: the spectral radius of the
+                        propagator over the window (repeated squaring, no eigensolver). For a
+                        linear time-invariant loop (NN off, intermediary) Phi = A_d^N and this is
+                        max Re lambda of the RK4 map, i.e. of the loop to O(|lambda|^5 dt^4), for
+                        any window and any forcing (gravity offset, reference): independent of
+                        offsets and of the horizon. On a trajectory that settles to an
+                        equilibrium it tends to the equilibrium's max Re lambda.
+      growth_rate_norm  (1/tau) log ||Phi(T, t0)||_2 (the finite-time Lyapunov exponent): >=
+                        growth_rate; the gap is transient (non-normal) amplification, at most
+                        log(cond of the eigenvectors) / tau in the linear case. Depends on the
+                        units of the state components; growth_rate does not.
+      growth_window     tau [s] actually covered (shorter if the sample failed; NaN-rate if 0).
+      growth_step_mismatch  max over the window of ||step(y_k) - y_(k+1)||_inf / (1 + ||y_(k+1)||_inf):
+                        the metric's own step against the engine's next state, so a metric built
+                        for another model / law / setup shows (rounding level for rk4; the
+                        RK4-vs-dopri5 step difference with integrator='dopri5').
+
+    Cost: about (d + 1) closed-loop steps per step (d = 7 for the scalar law, 6 + 3P for the
+    matrix law, more for the full model); the jvps run from t = 0 (masked before t0).
+    """
+
+    name: ClassVar[str] = "growth_rate"
+
+    def __init__(self, model: str, law: str, setup, start_frac: float = 0.5):
+        if not (0.0 <= float(start_frac) < 1.0):
+            raise ValueError(f"GrowthRate: start_frac must lie in [0, 1), got {start_frac!r}")
+        object.__setattr__(self, "model", str(model))
+        object.__setattr__(self, "law", str(law))
+        object.__setattr__(self, "setup", setup)
+        object.__setattr__(self, "start_frac", float(start_frac))
+        leaves, treedef = jax.tree_util.tree_flatten(setup)
+        key = tuple((np.asarray(x).shape, np.asarray(x).dtype.str, np.asarray(x).tobytes()) for x in leaves)
+        object.__setattr__(self, "_key", (self.model, self.law, self.start_frac, treedef, key))
+
+    def __setattr__(self, *a):
+        raise AttributeError("GrowthRate is immutable (static jit configuration)")
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, GrowthRate) and self._key == other._key
+
+    def __repr__(self):
+        return f"GrowthRate(model={self.model!r}, law={self.law!r}, start_frac={self.start_frac})"
+
+    @classmethod
+    def for_run(cls, *, model="intermediary", law="scalar", reference=None, basis=None, psi_star=0.0,
+                disturbance=None, start_frac: float = 0.5):
+        """The metric for a simulate_batch call with these arguments (pass the same ones to
+        simulate_batch; disturbance: a disturbance.Spec, e.g. disturbance.spec_for(batch, dt),
+        not 'auto')."""
+        from .. import sim
+
+        if isinstance(disturbance, str):
+            raise ValueError("GrowthRate.for_run: pass the run's disturbance spec (disturbance.spec_for(batch, dt)), "
+                             "not 'auto'")
+        return cls(model, law, sim.make_setup(reference, basis, psi_star, disturbance), start_frac)
+
+    def _k0(self, ctx):
+        return int(round(self.start_frac * ctx.n_steps))
+
+    def _step(self, ctx, t, unravel):
+        from .. import sim
+        from ..integrate import rk4_increment
+
+        def f(tt, yy):
+            return sim.signals_and_rate(tt, yy, ctx.params, self.setup, model=self.model, law=self.law)[1]
+
+        def F(x):
+            yy = unravel(x)
+            return ravel_pytree(jax.tree.map(jnp.add, yy, rk4_increment(f, t, yy, ctx.dt)))[0]
+
+        return F
+
+    def init(self, sig, y, ctx):
+        x, _ = ravel_pytree(y)
+        d = x.shape[0]
+        z = jnp.zeros((), x.dtype)
+        return (jnp.eye(d, dtype=x.dtype), z, jnp.zeros((), jnp.int32), jnp.zeros_like(x), z)
+
+    def update(self, carry, k, t, sig, y, ctx):
+        M, logs, count, pred, mism = carry
+        x, unravel = ravel_pytree(y)
+        k0 = self._k0(ctx)
+        # the engine's state k against this metric's step from state k - 1
+        rel = jnp.max(jnp.abs(x - pred)) / (1.0 + jnp.max(jnp.abs(x)))
+        mism = jnp.where(k > k0, jnp.maximum(mism, rel), mism)
+        M = jnp.where(k == k0, jnp.eye(x.shape[0], dtype=x.dtype), M)
+        nxt, lin = jax.linearize(self._step(ctx, t, unravel), x)
+        JM = jax.vmap(lin, in_axes=1, out_axes=1)(M)
+        n = jnp.sqrt(jnp.sum(JM * JM))
+        prop = (k >= k0) & (k < ctx.n_steps) & jnp.isfinite(n) & (n > 0)
+        M = jnp.where(prop, JM / jnp.where(prop, n, 1.0), M)
+        logs = jnp.where(prop, logs + jnp.log(jnp.where(prop, n, 1.0)), logs)
+        count = count + prop.astype(jnp.int32)
+        return (M, logs, count, nxt, mism)
+
+    def finalize(self, carry, ctx):
+        M, logs, count, _, mism = carry
+        tau = count.astype(M.dtype) * ctx.dt
+        inv = jnp.where(count > 0, 1.0 / jnp.where(count > 0, tau, 1.0), jnp.nan)
+        rho = _log_spectral_radius(M)
+        sv = 0.5 * _log_spectral_radius(M.T @ M)
+        return {"growth_rate": (logs + rho) * inv, "growth_rate_norm": (logs + sv) * inv,
+                "growth_window": tau, "growth_step_mismatch": mism}
+
+
+UNITS.update({"growth_rate": "1/s", "growth_rate_norm": "1/s", "growth_window": "s", "growth_step_mismatch": ""})

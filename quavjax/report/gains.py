@@ -4,6 +4,8 @@ Clopper-Pearson intervals. Draws; computes nothing new."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from . import style
 from .section import Figure, Section, Table
 
@@ -35,7 +37,8 @@ def section(result, outdir) -> Section:
         figs.append(Figure(style.save(fig, outdir, f"gain_map_{key}.png"),
                            f"{r.name}: each run at its (kappa1, kappa2), classified by its ultimate ||e1|| "
                            f"(tracks <= {r.config['track_tol']} m; diverged: non-finite, > {r.config['diverge_e1']} m "
-                           "or growing); grey: the theorem's sufficient region."))
+                           f"perturbations growing faster than {r.config.get('rate_tol', 0):g} 1/s, or drifting); "
+                           "grey: the theorem's sufficient region."))
         rates = r.rates()
         rows = []
         for region, d in rates.items():
@@ -45,6 +48,8 @@ def section(result, outdir) -> Section:
                                             for c in ("tracks", "bounded", "diverged")])
         tables.append(Table(f"{r.name}: runs per class, with {100 * r.level:g} % Clopper-Pearson intervals on the rate",
                             ["region", "n", "tracks", "bounded", "diverged"], rows))
+        if "growth_rate" in t:
+            tables.append(_growth_table(r))
         verdicts.extend(r.verdicts())
         data[r.name] = r.summary()
     text = ("kappa1 and kappa2 are drawn uniformly across and below the theorem's region, with damping K, mass "
@@ -52,6 +57,53 @@ def section(result, outdir) -> Section:
             "error dynamics are stable per axis iff kappa1 > 0 and kappa2 + K_i/m > 0 (trace -(kappa2 + K/m), "
             "determinant kappa1 kappa2): the theorem's conditions are sufficient, not necessary, and negative "
             "damping or actuator limits are where the loop can break. 'Tracks' is judged against a fixed "
-            "tolerance: with gains of order 1 the gravity offset g/(kappa1 kappa2) alone exceeds it.")
+            "tolerance: with gains of order 1 the gravity offset g/(kappa1 kappa2) alone exceeds it.\n\n"
+            + _GROWTH_TEXT)
     return Section(key="gain_conditions", title="Gain conditions kappa1 > 1/2, kappa2 > 1: needed or not?",
                    text=text, figures=figs, tables=tables, verdicts=verdicts, data=data)
+
+
+_GROWTH_TEXT = (
+    "**How 'diverged' is decided.** A run is diverged if it blows up or goes non-finite, if its ultimate ||e1|| "
+    "exceeds diverge_e1, if perturbations of it grow (growth_rate > rate_tol), or if ||e1|| doubles from one "
+    "quarter of the horizon to the next while growth_rate >= -rate_tol (a drift). growth_rate is "
+    "(1/tau) log rho(Phi), the spectral radius of the tangent propagator Phi of the integrator's step over the "
+    "window [rate_start T, T] (tau its length), carried by jvps of the step in the same scan "
+    "(quavjax.mc.metrics.GrowthRate): it measures how perturbations grow, so the gravity offset that hid slow "
+    "instabilities from a size test (issue 13: draws with max Re lambda up to 0.147 1/s were 'bounded') does "
+    "not enter it. What was checked (benchmarks/growth_verdict.py, float32): with the NN term off "
+    "(gamma = 1e-9; the loop is then linear and its eigenvalues are the truth), on 2000 draws with K in "
+    "[-3, 1] holding a hover point for 30 s, |growth_rate - max Re lambda| stays at rounding level "
+    "(a few 1e-6 1/s) for windows from 1 s to 15 s, so the verdict misses no draw with max Re lambda > rate_tol "
+    "and calls none with max Re lambda < -rate_tol diverged by the rate; the 'linear test disagrees' count of "
+    "such a run counts only draws within +-rate_tol of neutral. Limits: a rate within +-rate_tol "
+    "(1e-4 1/s by default, an e-folding time of 1e4 s) is not resolved; with the NN active or with attitude "
+    "models the rate is that of the run's own linearisation over the window, which settles to an attracting "
+    "equilibrium's max Re lambda (the NN holds some PD-unstable draws bounded, and those read negative) but "
+    "carries an error of order log(transient gain) / tau while the run is still travelling, and a neutral "
+    "direction (a limit cycle, a steady drift) reads ~0; polynomial growth is left to the size tests within "
+    "the horizon. growth_rate_norm, the finite-time Lyapunov exponent (1/tau) log ||Phi||, is in the table "
+    "beside it: never below growth_rate, biased upward by transient amplification (log(cond) / tau).")
+
+
+def _growth_table(r):
+    """The growth test's numbers for one scenario: how many runs each test flagged, and the rate's
+    spread among the runs not called diverged."""
+    t, c = r.table, r.config
+    d = t["cls"] == "diverged"
+    size = (t["status"] != 0) | ~(t["ultimate_e1"] <= c["diverge_e1"])
+    rows = [["blow-up, non-finite or ultimate ||e1|| > diverge_e1", int(size.sum())],
+            [f"growth_rate > rate_tol = {c['rate_tol']:g} 1/s (only)", int((t["rate_grows"] & ~size).sum())],
+            ["drift: 2x size growth with growth_rate >= -rate_tol (only)",
+             int((t["growing"] & ~t["rate_grows"] & ~size).sum())]]
+    nd = ~d & np.isfinite(t["growth_rate"])
+    if nd.any():
+        q = np.percentile(t["growth_rate"][nd], [0, 50, 100])
+        rows.append([f"growth_rate of the {int(nd.sum())} runs not diverged: min / median / max [1/s]",
+                     f"{q[0]:.3g} / {q[1]:.3g} / {q[2]:.3g}"])
+    pu = ~t["linear_stable"] & ~d
+    rows.append(["PD-unstable by the linear test, not diverged (held by the NN or limits, or within +-rate_tol)",
+                 int(pu.sum())])
+    win = float(np.nanmax(t["growth_window"])) if np.isfinite(t["growth_window"]).any() else float("nan")
+    return Table(f"{r.name}: the diverged verdict's tests (growth rate over the last {win:.3g} s of "
+                 f"{c['t_final']:g} s)", ["test", "runs"], rows)
