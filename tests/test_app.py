@@ -144,7 +144,6 @@ def _cli(args, env, cwd, timeout=180):
         ("integrator.dt=-0.01", "integrator.dt"),  # negative dt
         ("params.kappa2=0", "params.kappa2"),  # kappa <= 0
         ("uncertainty.fields.m.high=0.1", "uncertainty.fields.m"),  # empty range (low 0.4 > high 0.1)
-        ("params.kapa1=2", "did you mean 'params.kappa1'"),  # misspelled key
         ("mc.out_dir=README.md/x", "mc.out_dir"),  # a folder under a regular file (OSError before)
         ("mc.n_samples=1000000000000", "mc.n_samples"),  # more memory than the machine has (MemoryError before)
     ],

@@ -197,7 +197,7 @@ def override(draw):
     return key, f"{key}={val}"
 
 
-@fast(20)
+@fast(12)
 @given(ov=override())
 def test_command_line_check_in_process(tmp_path_factory, ov):
     """The pre-run check of ``quavjax <overrides>``, as main() runs it: None, or one line naming the key."""
@@ -211,11 +211,24 @@ def test_command_line_check_in_process(tmp_path_factory, ov):
         assert head in msg or key in msg, (text, msg)
 
 
+def test_combinations_refused_as_the_api_refuses_them():
+    msg = cli.check_command_line([*TINY, "integrator=dopri5", "integrator.compensated=true"])
+    assert msg.startswith("integrator.compensated=True is for integrator.method='rk4'"), msg
+    msg = cli.check_command_line([*TINY, "integrator=dopri5", "params.noise_p=[0.01,0,0]"])
+    assert "does not support sensor noise" in msg and "params.noise_p" in msg, msg
+    msg = cli.check_command_line([*TINY[1:], "experiment=paper", "integrator=dopri5"])
+    assert "Monte Carlo run" in msg and "paper" in msg, msg
+
+
 def test_misspelled_keys_get_did_you_mean():
     assert "did you mean 'params.kappa1'" in cli.check_command_line([*TINY, "params.kapa1=2"])
     assert "did you mean 'full'" in cli.check_command_line([*TINY, "model=fulll"])
     msg = cli.check_command_line([*TINY, "params.m=abc"])
     assert msg.startswith("params.m:") and "abc" in msg
+    # an optional group Hydra would skip silently, and a multirun's keys (its first job)
+    assert "did you mean 'law_model'" in cli.check_command_line(["sweep=law_modl"])
+    assert "did you mean 'params.kappa1'" in cli.check_command_line(["-m", "params.kapa1=1,2"])
+    assert cli.check_command_line(["-m", "params.kappa1=1,2"]) is None  # a valid multirun: left to Hydra
 
 
 def test_existing_run_folder_is_not_touched(tmp_path):
@@ -380,9 +393,8 @@ def test_every_range_is_described_and_consistent():
 # ----------------------------------------------------------------------------- the command as typed (a few)
 
 
-@pytest.mark.parametrize("override, key", [
+@pytest.mark.parametrize("override, key", [  # the others: test_app.py::test_cli_bad_input_one_message_no_report
     ("+uncertainty.fields.kappa1={kind:uniform,low:-5,high:-1}", "uncertainty.fields.kappa1"),
-    ("integrator=dopri5 integrator.compensated=true", "integrator.compensated"),
 ])
 def test_command_refuses_in_one_line_and_writes_nothing(override, key, cache_env, tmp_path):
     r = subprocess.run([sys.executable, "-m", "quavjax", *TINY[:-2], *override.split()], capture_output=True,

@@ -358,6 +358,32 @@ def _plain_run(argv) -> Optional[list]:
     return list(args.overrides)
 
 
+def _multirun_first_job(argv) -> Optional[list]:
+    """For ``quavjax -m <overrides>``: the overrides with every sweep replaced by its first value
+    (enough to find unknown keys and missing choices, which do not depend on the value), or None
+    when that cannot be done faithfully (a glob, a value that does not read back alone)."""
+    try:
+        from hydra._internal.utils import get_args_parser
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        args = get_args_parser().parse_args(list(argv))
+        if not args.multirun or args.config_path or args.config_name or args.config_dir or args.cfg or args.help:
+            return None
+        parser = OverridesParser.create()
+        out = []
+        for o in parser.parse_overrides(list(args.overrides)):
+            if o.is_sweep_override():
+                first = f"{o.get_key_element()}={next(iter(o.sweep_string_iterator()))}"
+                if parser.parse_override(first).is_sweep_override():
+                    return None
+                out.append(first)
+            else:
+                out.append(o.input_line)
+        return out
+    except Exception:
+        return None
+
+
 def check_command_line(argv) -> Optional[str]:
     """The pre-run check of ``quavjax <argv>``, in-process and before Hydra writes anything
     (no run folder, no .hydra record, no log): None when the run may start (or when the command
@@ -372,11 +398,32 @@ def check_command_line(argv) -> Optional[str]:
 
     overrides = _plain_run(argv)
     if overrides is None:
+        first = _multirun_first_job(argv)
+        if first is None:
+            return None
+        try:  # a multirun: the keys and choices of its first job (its values are checked per job)
+            compose(first)
+        except Exception as e:
+            from hydra.errors import MissingConfigException
+
+            if isinstance(e, MissingConfigException) or "Could not override" in str(e):
+                return explain_compose_error(e, first)
         return None
     try:
         cfg = compose(overrides, return_hydra_config=True)
     except Exception as e:
         return explain_compose_error(e, overrides)
+    try:  # an optional group Hydra skips silently when the name is not there
+        sweep = OmegaConf.select(cfg, "hydra.runtime.choices.sweep")
+    except Exception:  # pragma: no cover
+        sweep = None
+    if sweep is not None:
+        from . import sweeps
+        from .schema import did_you_mean
+
+        names = list(sweeps.files())
+        if sweep not in names:
+            return f"sweep={sweep}: there is no sweep {sweep!r}{did_you_mean(sweep, names)} (sweeps: {', '.join(names)})"
     try:
         if str(OmegaConf.select(cfg, "hydra.mode") or "").endswith("MULTIRUN"):
             return None
