@@ -25,39 +25,13 @@ import numpy as np
 
 from ..params import VECTOR_FIELDS, Params, check_params, field_names
 from ..reference import make_reference
+from ..stats import ndtri
 from . import _sobol_table
 from .spec import Dist, UncertaintySpec
 
 # --- inverse CDFs ----------------------------------------------------------------------------
 
-# Acklam's rational approximation of the standard normal quantile (relative error < 1.2e-9).
-_A = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02,
-      -3.066479806614716e01, 2.506628277459239e00)
-_B = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01,
-      -1.328068155288572e01)
-_C = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00,
-      4.374664141464968e00, 2.938163982698783e00)
-_D = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
-
-
-def ndtri(p: np.ndarray) -> np.ndarray:
-    """Standard normal quantile Phi^{-1}(p) for p in (0, 1) (0 -> -inf, 1 -> +inf)."""
-    p = np.asarray(p, dtype=np.float64)
-    x = np.empty_like(p)
-    lo, hi = 0.02425, 1 - 0.02425
-    m = (p > lo) & (p < hi)
-    q = p[m] - 0.5
-    r = q * q
-    x[m] = ((((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r + _A[5]) * q) / (
-        ((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r + _B[4]) * r + 1
-    )
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for mask, sign, pp in ((p <= lo, 1.0, p), (p >= hi, -1.0, 1 - p)):
-            qq = np.sqrt(-2 * np.log(pp[mask]))
-            x[mask] = sign * (((((_C[0] * qq + _C[1]) * qq + _C[2]) * qq + _C[3]) * qq + _C[4]) * qq + _C[5]) / (
-                (((_D[0] * qq + _D[1]) * qq + _D[2]) * qq + _D[3]) * qq + 1
-            )
-    return x
+# the normal quantile is stats.ndtri (Acklam's rational approximation, -inf / +inf at 0 / 1)
 
 
 def _ncdf(x: float) -> float:
