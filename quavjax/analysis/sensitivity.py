@@ -19,13 +19,20 @@ Intervals (``interval``):
         re-pool). Randomised QMC replicates are i.i.d., so this is the textbook RQMC interval.
     "bootstrap": percentile bootstrap over the rows (rows resampled jointly, NumPy generator
         seeded from ``seed``). Rows of a Sobol net are not i.i.d.: this interval measures the
-        plain Monte Carlo spread and is far too wide for a smooth metric (over-covers).
-benchmarks/sobol_accuracy.py measures both (coverage over hundreds of scrambles on Ishigami
-and the Sobol G-function, analytic indices known) and the accuracy against SALib at equal
-cost; benchmarks/results/sobol_accuracy.md holds the numbers. The trade-off it shows: one
-replicate (a single net of n points) is the most accurate design (SALib's), R replicates of
-n / R points are less accurate by roughly R^(alpha - 1/2) for an RQMC error ~ n^-alpha but give
-intervals with their nominal coverage.
+        plain Monte Carlo spread, mostly far too wide for a smooth metric (over-covers).
+benchmarks/sobol_accuracy.py measures both on Ishigami and the Sobol G-function (analytic
+indices known; 500 independent scrambles each; benchmarks/results/sobol_accuracy.md):
+    coverage of nominal 95 % intervals, pooled over the indices, at n = 256 and 1024 rows:
+    replicates = 8: 0.952 / 0.957 (Ishigami), 0.945 / 0.958 (G), every index within 0.926-0.974;
+    bootstrap (replicates = 1): 0.982 / 1.000 and 0.970 / 0.998, single indices 0.866-1.000 --
+    mis-calibrated both ways, mostly far too wide (SALib's normal bootstrap behaves the same).
+    RMSE at n = 8192 rows against SALib 1.6 at the same cost: replicates = 1 equals it within the
+    sampling error (S1 0.99x / 1.01x, ST 0.88x / 1.15x on Ishigami / G); replicates = 8 pays for its
+    calibrated intervals with 2.0-2.2x SALib's RMSE on S1 and 3.2-3.6x on ST (a net of n / 8
+    points converges less far than one of n), still 3-6x better than i.i.d. sampling.
+So: the default (8 replicates) gives intervals that mean what they say; replicates=1 gives the
+most accurate point estimates (SALib's) with uncalibrated bootstrap intervals (mostly too wide;
+at small n some too narrow).
 Rows with a non-finite value anywhere are dropped and counted.
 
 Local: the gradient of the metric at the nominal point w.r.t. every finite Params entry (one
