@@ -1,4 +1,4 @@
-"""Sensitivity section: Sobol indices with bootstrap intervals, local elasticities at the nominal
+"""Sensitivity section: Sobol indices with their intervals (across scrambled Sobol designs, or a bootstrap), local elasticities at the nominal
 point. Draws; computes nothing new."""
 
 from __future__ import annotations
@@ -12,6 +12,13 @@ from .section import Figure, Section, Table
 def section(result, outdir) -> Section:
     s, loc = result.sobol, result.local
     x = np.arange(len(s.names))
+    conf = int(s.conf * 100)
+    if s.interval == "replicates":
+        how = f"{conf} % Student-t intervals from the spread across {s.replicates} independently scrambled Sobol designs"
+        short = f"{conf} % intervals across {s.replicates} scrambled Sobol designs"
+    else:
+        how = f"{conf} % percentile bootstrap over {s.n_boot} resamples of the rows"
+        short = f"{conf} % bootstrap intervals"
     fig, ax = style.figure("full")
     w = 0.38
     for off, val, lo, hi, lab, c in ((-w / 2, s.S1, s.S1_lo, s.S1_hi, "first order S1", style.COLORS[0]),
@@ -21,7 +28,7 @@ def section(result, outdir) -> Section:
     ax.set_xticks(x, s.names)
     ax.axhline(0, color="k", lw=0.6)
     ax.set_ylabel("Sobol index")
-    ax.set_title(f"Sobol indices of {result.metric} ({int(s.conf * 100)} % bootstrap intervals, n = {s.n})")
+    ax.set_title(f"Sobol indices of {result.metric} ({short}, n = {s.n})")
     ax.legend()
     f1 = style.save(fig, outdir, "sensitivity_sobol.png")
 
@@ -38,8 +45,8 @@ def section(result, outdir) -> Section:
     f2 = style.save(fig, outdir, "sensitivity_local.png")
 
     st = s.table()
-    t1 = Table(f"Sobol indices of {result.metric} (Saltelli first order, Jansen total; {int(s.conf * 100)} % "
-               f"percentile bootstrap over {s.n_boot} resamples; {s.n_runs} runs, {s.n_dropped} rows dropped as non-finite)",
+    t1 = Table(f"Sobol indices of {result.metric} (Saltelli 2010 first order, Jansen total; {how}; "
+               f"{s.n_runs} runs, {s.n_dropped} rows dropped as non-finite)",
                st["columns"], [[r[0], *(round(v, 4) for v in r[1:])] for r in st["rows"]])
     lt = loc.table()
     nz = [r for r in lt["rows"] if r[2] != 0.0]
@@ -61,11 +68,12 @@ def section(result, outdir) -> Section:
         verdicts.append(f"Locally, {loc.names[i]} has the largest elasticity: 1 % more {loc.names[i]} changes "
                         f"{result.metric} by {loc.elasticity[i]:.3g} %.")
     text = (f"Which uncertain quantity drives **{result.metric}**: the box "
-            f"{', '.join(f'{k} in [{v[0]:g}, {v[1]:g}]' for k, v in result.box.items())}, sampled uniformly "
-            f"(A, B and AB_i matrices of {s.n} rows, seed {result.config['seed']}); horizon "
+            f"{', '.join(f'{k} in [{v[0]:g}, {v[1]:g}]' for k, v in result.box.items())}, drawn as a "
+            f"scrambled Sobol design (A, B and AB_i matrices of {s.n} rows in {s.replicates} independent "
+            f"scramble(s), seed {result.config['seed']}); horizon "
             f"{result.config['t_final']} s, dt {result.config['dt']} s. Local sensitivities are one reverse-mode "
             f"gradient at the nominal point.")
     return Section(key="sensitivity", title="Sensitivity: Sobol indices and local gradients", text=text,
-                   figures=[Figure(f1, "First-order and total Sobol indices with bootstrap intervals."),
+                   figures=[Figure(f1, f"First-order and total Sobol indices with {short}."),
                             Figure(f2, "Largest local elasticities d log f / d log p at the nominal point.")],
                    tables=[t1, t2], verdicts=verdicts, data=result.summary())
