@@ -1,6 +1,9 @@
 """The gain-condition verdict's growth test (issue 13, item 1) against the ground truth.
 
-    python benchmarks/growth_verdict.py [N] [--x64] [--long T]   # default N = 2000, T = 150 s
+    python benchmarks/growth_verdict.py [N] [--x64] [--long T] [--dump]   # default N = 2000, T = 150 s
+
+(about 3 to 6 min on 2 busy cores at N = 2000; --dump also writes the per-draw numbers to
+benchmarks/results/growth-verdict-draws.npz)
 
 1. Linear case: run_gain_conditions(N, 0, K_range=(-3, 1), reference hover [0, 0, 1], t_final = 30,
    dt = 5e-3, base = paper_params().replace(gamma=1e-9)): the NN term is off to 1e-9 (gamma = 0
@@ -66,8 +69,10 @@ def main(argv):
             lam = np.maximum(lam, np.linalg.eigvals(A).real.max(axis=1))
         return lam
 
-    def old_verdict(t, r):
-        return (t["status"] != 0) | ~np.isfinite(t["ultimate_e1"]) | (t["ultimate_e1"] > r.config["diverge_e1"]) | t["growing"]
+    def old_verdict(t, r):  # the verdict before issue 13: size, and the 2x size growth alone
+        c = r.config
+        grow2x = (t["ultimate_e1"] > c["growth"] * t["e1_window_max"]) & (t["ultimate_e1"] > c["track_tol"])
+        return (t["status"] != 0) | ~np.isfinite(t["ultimate_e1"]) | (t["ultimate_e1"] > c["diverge_e1"]) | grow2x
 
     # 1. linear case ------------------------------------------------------------------------
     base0 = paper_params().replace(gamma=1e-9)
@@ -171,14 +176,49 @@ def main(argv):
                             "ult30": float(t3["ultimate_e1"][i]), "ult_long": float(ult_l[i]),
                             "win_long": float(win_l[i]), "status_long": int(st_l[i])} for i in bad]
     out["gamma3"] = g3
+    # the same draws judged on a 60 s horizon (the truth as above)
+    r60 = gains.run_gain_conditions(n, 0, base=base3, **dict(kw, t_final=60.0))
+    d60 = r60.table["cls"] == "diverged"
+    out["gamma3_T60"] = {"misses": int((~d60 & ~held).sum()), "false_alarms": int((d60 & held).sum()),
+                         "false_alarm_idx": np.flatnonzero(d60 & held).tolist()[:20],
+                         "held_and_linearly_unstable_called_diverged": int((held & (lam3 > 0) & d60).sum())}
 
+    if "--dump" in argv:  # the per-draw numbers, for trying other rules offline
+        cols = {"lin": (t, lam), "g3": (t3, lam3)}
+        np.savez(os.path.join(HERE, "results", "growth-verdict-draws.npz"), g3_held=held, g3_ult_long=ult_l,
+                 g3_win_long=win_l,
+                 **{f"{pre}_{key}": tt[col] for pre, (tt, _) in cols.items()
+                    for key, col in (("rate", "growth_rate"), ("early", "growth_rate_early"),
+                                     ("late", "growth_rate_late"), ("flow", "growth_flow_rate"), ("status", "status"),
+                                     ("ult", "ultimate_e1"), ("win", "e1_window_max"), ("cls", "cls"))},
+                 **{f"{pre}_lam": lm for pre, (_, lm) in cols.items()})
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
     base = os.path.join(HERE, "results", f"growth-verdict-{stamp}")
     with open(base + ".json", "w") as fh:
         json.dump(out, fh, indent=1, default=float)
-    md = [f"# growth verdict, {stamp} (n = {n}, {out['dtype']})", "", "```json", json.dumps(out, indent=1, default=float),
-          "```", ""]
+    L, G, G60 = out["linear"], out["gamma3"], out["gamma3_T60"]
+    md = [f"# growth verdict, {stamp} (n = {n}, {out['dtype']})", "",
+          "Rule: diverged if blow-up / non-finite, ultimate ||e1|| > 1e3 m, growth_rate > 1e-4 1/s and "
+          "growth_rate_late > 1e-4 1/s (spectral radius of the jvp tangent propagator over [T/2, T] and over "
+          "[3T/4, T]), or 2x size growth with growth_rate >= -1e-4.", "",
+          f"- linear (gamma = 1e-9), T = 30 s: {L['n_unstable']} draws with max Re lambda > 0 "
+          f"({L['n_unstable_gt_1e-3']} above 1e-3); misses new {L['misses_gt_1e-3']['new']}, old (2x test) "
+          f"{L['misses_gt_1e-3']['old']} (max Re lambda {L['old_missed_lam_range']}); false alarms among "
+          f"{L['false_alarms']['lam < -0']['n']} stable draws: new {L['false_alarms']['lam < -0']['new']}, old "
+          f"{L['false_alarms']['lam < -0']['old']}; max |growth_rate - max Re lambda| = "
+          f"{L['rate_error_max (status ok)']:.2g} 1/s",
+          "- rate resolution vs horizon (first 256 draws; window = T/2): "
+          + "; ".join(f"T = {k} s: rho-rate err {v['max_err_growth_rate']:.2g}, FTLE err {v['max_err_growth_rate_norm']:.2g}"
+                      for k, v in out["resolution_vs_horizon"].items()),
+          f"- gamma = 3, T = 30 s, truth from a {G['T_long']:g} s run: held bounded {G['held_bounded_at_T_long']}; "
+          f"misses {G['misses (called not diverged, not held by T_long)']}; false alarms "
+          f"{G['false_alarms (called diverged, held by T_long)']} "
+          f"({[e['i'] for e in G['false_alarm_examples']]}); PD-unstable and held: {G['held_and_linearly_unstable']}, "
+          f"of them called diverged {G['held_and_linearly_unstable_called_diverged']}; draw 1537: "
+          f"{G.get('draw_1537', {}).get('cls')} (growth_rate {G.get('draw_1537', {}).get('growth_rate', float('nan')):.3g})",
+          f"- gamma = 3, T = 60 s: misses {G60['misses']}, false alarms {G60['false_alarms']} ({G60['false_alarm_idx']})",
+          "", "```json", json.dumps(out, indent=1, default=float), "```", ""]
     with open(base + ".md", "w") as fh:
         fh.write("\n".join(md))
     print(json.dumps(out, indent=1, default=float))

@@ -112,6 +112,8 @@ def test_growth_rate_is_the_eigenvalue_on_the_linear_loop():
     assert lam == pytest.approx([0.1470877, 0.002, -0.002, -1.25], abs=1e-7)
     # the rate is the eigenvalue for any window (float32 rounding: measured <= 4e-6 1/s)
     assert np.abs(t["growth_rate"] - lam).max() < 2e-5
+    for half in ("growth_rate_early", "growth_rate_late"):  # each half of the window too
+        assert np.abs(t[half] - lam).max() < 2e-5
     assert np.all(t["growth_rate_norm"] >= t["growth_rate"] - 1e-6)  # the FTLE bounds it from above
     assert t["growth_window"] == pytest.approx([15.0] * 4)
     assert t["cls"][:2].tolist() == ["diverged", "diverged"] and "diverged" not in t["cls"][2:].tolist()
@@ -130,3 +132,17 @@ def test_growth_rate_does_not_call_a_held_bounded_run_diverged():
     assert t["cls"][0] != "diverged" and t["growth_rate"][0] < -1e-2
     assert t["ultimate_e1"][0] == pytest.approx(0.9087, abs=0.02)  # the long-run value (dt = 5e-3)
     assert t["cls"][2] != "diverged"
+
+
+def test_section_states_the_growth_rule(pair, tmp_path):
+    from quavjax.report import gains as rep
+
+    sec = rep.section(list(pair), tmp_path)
+    assert "How 'diverged' is decided" in sec.text and "rate_tol" in sec.text and "Limits" in sec.text
+    tabs = [tb for tb in sec.tables if "verdict's tests" in tb.caption]
+    assert len(tabs) == 2
+    unstable = pair[1].table
+    rows = {row[0]: row[1] for row in tabs[1].rows}
+    n_size = int(((unstable["status"] != 0) | (unstable["ultimate_e1"] > 1e3)).sum())
+    assert rows["blow-up, non-finite or ultimate ||e1|| > diverge_e1"] == n_size
+    assert np.all(unstable["growth_rate"][unstable["status"] == 0] > 0)  # K/m <= -5: fast instabilities

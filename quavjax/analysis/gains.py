@@ -16,25 +16,30 @@ quavjax.mc.simulate_batch and classifies each run:
   tracks    ultimate ||e1|| (max over t >= (1 - tail) t_final) <= track_tol
   bounded   finite and ultimate ||e1|| <= diverge_e1, but not tracking
   diverged  non-finite / blow-up (engine status != 0), or ultimate ||e1|| > diverge_e1, or
-            perturbations grow: growth_rate > rate_tol (below), or
+            perturbations grow: growth_rate > rate_tol and growth_rate_late > rate_tol (below), or
             drifting: the tail's max ||e1|| exceeds `growth` times the max over the window
             before it ([1 - 2 tail, 1 - tail) t_final) and track_tol while growth_rate >= -rate_tol
             (a loop whose linearisation decays is rising toward its offset, not growing)
 The growth test (issue 13): growth_rate = (1/tau) log rho(Phi(T, t0)), the spectral radius of
 the tangent propagator of the integrator's step over [t0, T], t0 = rate_start T, tau = T - t0,
-propagated by jvps of the step in the same scan (quavjax.mc.metrics.GrowthRate). It does not see
-offsets (the gravity offset, the reference): only how perturbations grow. Limits:
+propagated by jvps of the step in the same scan (quavjax.mc.metrics.GrowthRate);
+growth_rate_late is the same over the window's second half. It does not see offsets (the gravity
+offset, the reference): only how perturbations grow. Limits:
 - linear loop (NN off, intermediary): growth_rate is max Re lambda of the RK4 map, i.e. of the
-  loop to O(|lambda|^5 dt^4), for any window: measured |growth_rate - max Re lambda| <= 4e-6 1/s
-  in float32 from tau = 1 s to 15 s (benchmarks/growth_verdict.py), so rate_tol = 1e-4 1/s
-  separates every draw with max Re lambda > 1e-4 from every one below -1e-4; a draw inside
-  +-1e-4 1/s (e-folding time >= 1e4 s) is beyond what the verdict claims to resolve.
+  loop to O(|lambda|^5 dt^4), for any window, and so are its two halves: measured
+  |growth_rate - max Re lambda| <= 2e-5 1/s in float32 for windows tau = 1 s to 15 s
+  (benchmarks/growth_verdict.py, rounding), so rate_tol = 1e-4 1/s separates every draw with
+  max Re lambda > 1e-4 from every one below -1e-4; a draw inside +-1e-4 1/s (e-folding time
+  >= 1e4 s) is beyond what the verdict claims to resolve. The horizon sets only the rounding.
 - nonlinear loop (NN active, attitude models, limits): the rate is of the trajectory's own
   linearisation over the window; it tends to an attracting equilibrium's max Re lambda once the
   run sits near it, with an error of order log(transient gain) / tau while the run is still
   travelling; a bounded orbit that is not an equilibrium (a limit cycle) has a neutral direction
   and sits at rate ~ 0 +- O(1/tau). Polynomial growth (a fall at terminal speed) has rate ~ 0:
-  the size tests above catch it within the horizon, nothing catches it beyond.
+  the size tests above catch it within the horizon, nothing catches it beyond. Measured at
+  gamma = 3 on the same 2000 hover draws, against a 150 s run of each: no miss, 3 of the 537
+  bounded draws called diverged (still travelling at 30 s, or spiralling out to a bounded orbit),
+  22 of the 23 PD-unstable draws the NN holds bounded not called diverged.
 growth_rate_norm (the finite-time Lyapunov exponent, (1/tau) log ||Phi||_2) is kept in the table:
 >= growth_rate, biased upward by transient (non-normal) amplification, log(cond) / tau.
 Default track_tol = 1 m: with gains of order 1 the steady z-offset g/(kappa1 kappa2) of the
@@ -319,7 +324,10 @@ def run_gain_conditions(
     if np.any((status == 0) & ~(mism <= 1e-4)):
         raise RuntimeError(f"run_gain_conditions: the growth metric's step disagrees with the engine's "
                            f"(max relative mismatch {np.nanmax(mism):.3g}); its rate would be of another loop")
-    rate_grows = (status == 0) & (rate > rate_tol)
+    late = np.asarray(t["growth_rate_late"], float)
+    # growth over the window that persists into its second half (for a linear loop the two are
+    # the same number; a nonlinear run whose late propagator contracts is settling)
+    rate_grows = (status == 0) & (rate > rate_tol) & ~(late <= rate_tol)
     # the 2x size test only where the linearisation along the run does not decay (a drift, a
     # fall: rate ~ 0); a decaying loop that rises toward its offset is not growing
     growing = (ult > growth * win) & (ult > track_tol) & ~(rate < -rate_tol)
@@ -334,7 +342,10 @@ def run_gain_conditions(
                  z_offset_pred=g / (k1 * k2), ult_over_offset=ult / (g / (k1 * k2)),
                  e1_window_max=win, growing=growing, growth_rate=rate,
                  growth_rate_norm=np.asarray(t["growth_rate_norm"], float),
-                 growth_window=np.asarray(t["growth_window"], float), rate_grows=rate_grows)
+                 growth_window=np.asarray(t["growth_window"], float),
+                 growth_flow_rate=np.asarray(t["growth_flow_rate"], float),
+                 growth_rate_early=np.asarray(t["growth_rate_early"], float),
+                 growth_rate_late=np.asarray(t["growth_rate_late"], float), rate_grows=rate_grows)
     config = dict(n=n, seed=seed, kappa1_range=k1r, kappa2_range=k2r, K_range=Kr, mass_range=mr,
                   p0_spread=p0_spread, v0_spread=v0_spread, model=model, law=law,
                   thrust_to_weight=thrust_to_weight if math.isfinite(thrust_to_weight) else "inf",

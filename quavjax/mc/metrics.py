@@ -403,6 +403,13 @@ class GrowthRate:
                         growth_rate; the gap is transient (non-normal) amplification, at most
                         log(cond of the eigenvectors) / tau in the linear case. Depends on the
                         units of the state components; growth_rate does not.
+      growth_rate_early, growth_rate_late  the same over the window's first and second halves
+                        (the propagator is restarted at the midpoint; growth_rate is that of their
+                        product, so it costs no extra jvp). Equal to growth_rate for a linear loop;
+                        on a run still travelling toward a bounded state they differ.
+      growth_flow_rate  log(max ||y_(k+1) - y_k|| over the window's second half / the same over its first
+                        half) / (tau / 2): how fast the run's own motion grows (offset-free for a
+                        constant reference; NaN if a half was not reached).
       growth_window     tau [s] actually covered (shorter if the sample failed; NaN-rate if 0).
       growth_step_mismatch  max over the window of ||step(y_k) - y_(k+1)||_inf / (1 + ||y_(k+1)||_inf):
                         the metric's own step against the engine's next state, so a metric built
@@ -469,18 +476,29 @@ class GrowthRate:
 
     def init(self, sig, y, ctx):
         x, _ = ravel_pytree(y)
-        d = x.shape[0]
+        eye = jnp.eye(x.shape[0], dtype=x.dtype)
         z = jnp.zeros((), x.dtype)
-        return (jnp.eye(d, dtype=x.dtype), z, jnp.zeros((), jnp.int32), jnp.zeros_like(x), z)
+        zi = jnp.zeros((), jnp.int32)
+        # (M, log scale, steps) of the window's second half, the same of its first half, the
+        # predicted next state, the step mismatch, the run's max step size per half
+        return ((eye, z, zi), (eye, z, zi), jnp.zeros_like(x), z, (z, z))
 
     def update(self, carry, k, t, sig, y, ctx):
-        M, logs, count, pred, mism = carry
+        (M, logs, count), first, pred, mism, (s1, s2) = carry
         x, unravel = ravel_pytree(y)
         k0 = self._k0(ctx)
+        k1 = (k0 + ctx.n_steps) // 2
+        eye = jnp.eye(x.shape[0], dtype=x.dtype)
         # the engine's state k against this metric's step from state k - 1
         rel = jnp.max(jnp.abs(x - pred)) / (1.0 + jnp.max(jnp.abs(x)))
         mism = jnp.where(k > k0, jnp.maximum(mism, rel), mism)
-        M = jnp.where(k == k0, jnp.eye(x.shape[0], dtype=x.dtype), M)
+        # at the midpoint k1 the first half's propagator is put aside and a new one starts
+        at_mid = (k == k1) & (k1 > k0)
+        first = jax.tree.map(lambda a, b: jnp.where(at_mid, a, b), (M, logs, count), first)
+        restart = (k == k0) | at_mid
+        M = jnp.where(restart, eye, M)
+        logs = jnp.where(restart, 0.0, logs)
+        count = jnp.where(restart, 0, count)
         nxt, lin = jax.linearize(self._step(ctx, t, unravel), x)
         JM = jax.vmap(lin, in_axes=1, out_axes=1)(M)
         n = jnp.sqrt(jnp.sum(JM * JM))
@@ -488,16 +506,39 @@ class GrowthRate:
         M = jnp.where(prop, JM / jnp.where(prop, n, 1.0), M)
         logs = jnp.where(prop, logs + jnp.log(jnp.where(prop, n, 1.0)), logs)
         count = count + prop.astype(jnp.int32)
-        return (M, logs, count, nxt, mism)
+        # the run's own step size ||y_(k+1) - y_k||^2, max over each half of the window
+        dx = jnp.sum((nxt - x) ** 2)
+        s1 = jnp.where(prop & (k < k1), jnp.maximum(s1, dx), s1)
+        s2 = jnp.where(prop & (k >= k1), jnp.maximum(s2, dx), s2)
+        return ((M, logs, count), first, nxt, mism, (s1, s2))
 
     def finalize(self, carry, ctx):
-        M, logs, count, _, mism = carry
-        tau = count.astype(M.dtype) * ctx.dt
-        inv = jnp.where(count > 0, 1.0 / jnp.where(count > 0, tau, 1.0), jnp.nan)
-        rho = _log_spectral_radius(M)
-        sv = 0.5 * _log_spectral_radius(M.T @ M)
-        return {"growth_rate": (logs + rho) * inv, "growth_rate_norm": (logs + sv) * inv,
-                "growth_window": tau, "growth_step_mismatch": mism}
+        (M, logs, count), (M1, logs1, count1), _, mism, (s1, s2) = carry
+        dt = ctx.dt
+
+        def rate(log_scale, mat, steps):
+            tau = steps.astype(mat.dtype) * dt
+            inv = jnp.where(steps > 0, 1.0 / jnp.where(steps > 0, tau, 1.0), jnp.nan)
+            return (log_scale + _log_spectral_radius(mat)) * inv, \
+                (log_scale + 0.5 * _log_spectral_radius(mat.T @ mat)) * inv, tau
+
+        mid = count1 > 0  # the midpoint was reached: (M, logs, count) is the second half
+        MM = M @ M1
+        nn = jnp.sqrt(jnp.sum(MM * MM))
+        MM = MM / jnp.where(nn > 0, nn, 1.0)
+        whole = rate(jnp.where(mid, logs + logs1 + jnp.log(jnp.where(nn > 0, nn, 1.0)), logs),
+                     jnp.where(mid, MM, M), jnp.where(mid, count + count1, count))
+        early = rate(jnp.where(mid, logs1, logs), jnp.where(mid, M1, M), jnp.where(mid, count1, count))
+        late = rate(logs, M, jnp.where(mid, count, 0))
+        k0 = self._k0(ctx)
+        half = (ctx.n_steps - (k0 + ctx.n_steps) // 2) * dt
+        tiny = jnp.finfo(M.dtype).tiny
+        flow = jnp.where((s1 > 0) & (s2 > 0) & mid,
+                         0.5 * (jnp.log(jnp.maximum(s2, tiny)) - jnp.log(jnp.maximum(s1, tiny))) / half, jnp.nan)
+        return {"growth_rate": whole[0], "growth_rate_norm": whole[1], "growth_window": whole[2],
+                "growth_rate_early": early[0], "growth_rate_late": late[0],
+                "growth_step_mismatch": mism, "growth_flow_rate": flow}
 
 
-UNITS.update({"growth_rate": "1/s", "growth_rate_norm": "1/s", "growth_window": "s", "growth_step_mismatch": ""})
+UNITS.update({"growth_rate": "1/s", "growth_rate_norm": "1/s", "growth_window": "s", "growth_step_mismatch": "",
+              "growth_flow_rate": "1/s", "growth_rate_early": "1/s", "growth_rate_late": "1/s"})
