@@ -6,8 +6,8 @@
 benchmarks/results/growth-verdict-draws.npz)
 
 1. Linear case: run_gain_conditions(N, 0, K_range=(-3, 1), reference hover [0, 0, 1], t_final = 30,
-   dt = 5e-3, base = paper_params().replace(gamma=1e-9)): the NN term is off to 1e-9 (gamma = 0
-   itself is refused by params.RANGES), so the loop is linear and its eigenvalues are the truth:
+   dt = 5e-3, base = paper_params().replace(gamma=1e-9)): the NN term is off to 1e-9 (the
+   recorded results were made so; gamma = 0 is allowed too), so the loop is linear and its eigenvalues are the truth:
    per axis [[0, 1], [-k1 k2, -(k2 + K_i/m)]] and psi_hat's -beta. Reports misses (max Re lambda >
    1e-3, or > 0, not called diverged), false alarms (max Re lambda < -delta called diverged) for
    the new verdict and for the old one (size and 2x-growth tests only), and |growth_rate - max Re

@@ -105,7 +105,7 @@ def test_growth_rate_is_the_eigenvalue_on_the_linear_loop():
             _pd(1.0, 0.5, (-0.252, 0.25, 0.25), 0.5),  # k2 + K/m = -0.004: max Re lambda = +0.002
             _pd(1.0, 0.5, (-0.248, 0.25, 0.25), 0.5),  # +0.004: max Re lambda = -0.002 (slowly stable)
             _pd(1.0, 2.0, (0.25, 0.25, 0.25), 0.5)]  # clearly stable: -1.25
-    base = paper_params().replace(gamma=1e-9)  # NN off (gamma = 0 is refused by params.RANGES)
+    base = paper_params().replace(gamma=0.0)  # NN off: the loop is linear
     r = gains.run_gain_conditions(4, 0, base=base, draws=_draws(*rows), **GKW)
     t = r.table
     lam = np.array([_max_re_lambda(d, 2.0) for d in rows])

@@ -44,10 +44,10 @@ def fast(n: int):
     return settings(FAST, max_examples=n)
 
 # A few physical facts, stated here independently of RANGES (the test's own oracle).
-MUST_BE_POSITIVE = ("kappa1", "kappa2", "gamma", "m", "g", "Gamma", "inertia", "rotor_b", "rotor_d", "arm",
+MUST_BE_POSITIVE = ("kappa1", "kappa2", "m", "g", "inertia", "rotor_b", "rotor_d", "arm",
                     "cmd_omega", "cmd_zeta", "noise_period", "gust_omega")
-MUST_BE_NONNEG = ("beta", "sigma", "motor_tau", "kappa3", "kappa4", "gamma_a", "beta_a", "gust_std", "noise_p",
-                  "noise_v", "noise_att", "noise_rate", "delay", "dist_seed")
+MUST_BE_NONNEG = ("gamma", "Gamma", "beta", "sigma", "motor_tau", "kappa3", "kappa4", "gamma_a", "beta_a",
+                  "gust_std", "noise_p", "noise_v", "noise_att", "noise_rate", "delay", "dist_seed")
 
 
 @pytest.fixture(scope="module")
