@@ -165,3 +165,29 @@ def test_choose_dt_and_check_see_the_gusts():
         assert info_on.history != info_off.history  # the gusts changed the estimate
         chk = accuracy.check_accuracy(pb, dt_on, t_final=2.0, subsample=4, dtype="float64")
     assert "n_gust" in chk["disturbance"] and 0 < chk["max_pos_error"] <= tol
+
+
+def test_a_diverging_sample_is_not_compared_and_does_not_spoil_the_others():
+    """One diverging sample stopped the stacked DOP853 solve, and every error became inf with a
+    SciPy RuntimeWarning (issue 12): now it is listed as not comparable, the others are measured."""
+    import warnings
+
+    import jax.numpy as jnp
+
+    import quavjax as q
+    from quavjax import mc
+
+    p = q.params.broadcast_batch(q.paper_params(), 4)
+    K = np.tile(np.asarray(q.paper_params().K, float), (4, 1))
+    K[1] = -30.0  # a strongly destabilising damping: sample 1 diverges
+    p = p.replace(K=jnp.asarray(K))
+    r = q.simulate_batch(p, t_final=3.0, dt=0.01, progress=False)
+    assert r.table["status"].tolist() == [0, 1, 0, 0]
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        a = mc.check_accuracy(p, 0.01, t_final=3.0, subsample=4, table=r.table)
+    assert not [x for x in w if issubclass(x.category, RuntimeWarning)], [str(x.message) for x in w]
+    assert a["not_comparable"] == [1] and a["n_compared"] == 3
+    assert np.isnan(a["per_sample_max"][a["indices"].index(1)])
+    assert 0 < a["max_pos_error"] < 1e-3 and a["worst_index"] != 1
+    assert a["table_check"]["status_disagrees"] == []

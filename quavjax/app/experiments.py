@@ -348,11 +348,16 @@ def _run_mc(ctx: Context):
         acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"], table=results.table,
                                 **extra, **structural)
         results.metadata["accuracy"] = {k: acc[k] for k in ("max_pos_error", "worst_index", "t_at_max", "indices",
-                                                            "table_check") if k in acc}
+                                                            "n_compared", "not_comparable", "table_check") if k in acc}
         tc = acc["table_check"]
-        log.info("accuracy: max position error %.3g m against DOP853 on %d samples; the table's own metrics of "
+        if acc["not_comparable"]:
+            log.info("accuracy: %d of %d checked samples diverge in the DOP853 reference too (%s): no position "
+                     "error is measured for them", len(acc["not_comparable"]), len(acc["indices"]), acc["not_comparable"])
+        if not acc["n_compared"]:
+            log.warning("accuracy: no checked sample stays bounded, so the run's accuracy is not measured")
+        log.info("accuracy: max position error %.3g m against DOP853 on %d bounded samples; the table's own metrics of "
                  "the %d comparable ones agree with the reference's to %.2g relative (worst: %s)%s",
-                 acc["max_pos_error"], len(acc.get("indices", ())), tc["n_compared"], tc["max_rel"],
+                 acc["max_pos_error"], acc["n_compared"], tc["n_compared"], tc["max_rel"],
                  tc["worst_metric"], f"; {len(tc['status_disagrees'])} table status(es) contradict a bounded "
                  f"reference: {tc['status_disagrees']}" if tc["status_disagrees"] else "")
     return results

@@ -33,6 +33,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -287,8 +288,9 @@ def _check_disturbance(params_batch, disturbance, dt):
 
 
 def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol, disturbance=None):
-    """(k, T, 3) positions of a DOP853 solve (float64) of the k samples stacked into one system
-    (step control over all of them, so each sample is solved at least as tightly as alone)."""
+    """(k, T, dim) states of a DOP853 solve (float64) of the k samples stacked into one system
+    (step control over all of them, so each sample is solved at least as tightly as alone); if
+    that fails (a diverging sample), each sample alone, NaN where its own solve fails."""
     try:
         from scipy.integrate import solve_ivp
     except ImportError as e:  # pragma: no cover - depends on the environment
@@ -311,14 +313,27 @@ def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, b
     # the k samples as one stacked system: one jitted call per right-hand side for all of them
     rhs = jax.jit(lambda t, y: jax.vmap(rhs_one, in_axes=(0, None, 0))(sub64, t, y.reshape(k, dim)).reshape(-1))
 
-    def fun(t, y):
-        return np.asarray(rhs(jnp.float64(t), jnp.asarray(y)))
+    def solve(f, y_init):
+        """DOP853 on the grid, or None where it fails (a diverging sample overflows: that is
+        recorded by the caller as a reference that did not stay bounded, not warned about)."""
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            sol = solve_ivp(f, (0.0, t_final), np.asarray(y_init).reshape(-1), method="DOP853", t_eval=t_eval,
+                            rtol=rtol, atol=atol)
+        return sol.y.T if sol.status == 0 and sol.y.shape[1] == len(t_eval) else None
 
-    sol = solve_ivp(fun, (0.0, t_final), np.asarray(y0).reshape(-1), method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol)
-    if sol.status != 0 or sol.y.shape[1] != len(t_eval):
-        return np.full((k, len(t_eval), dim), np.nan)
-    ys = sol.y.T.reshape(len(t_eval), k, dim)
-    return np.transpose(ys, (1, 0, 2))  # (k, T, dim) flat states; State leaves flatten p first
+    ys = solve(lambda t, y: np.asarray(rhs(jnp.float64(t), jnp.asarray(y))), y0)
+    if ys is not None:
+        return np.transpose(ys.reshape(len(t_eval), k, dim), (1, 0, 2))  # (k, T, dim); State leaves flatten p first
+    # one diverging sample stops the stacked solve: solve each alone (NaN states where it fails)
+    rhs1 = jax.jit(lambda p, t, y: rhs_one(p, t, y))
+    out = np.full((k, len(t_eval), dim), np.nan)
+    for i in range(k):
+        p_i = jax.tree.map(lambda a: a[i], sub64)
+        yi = solve(lambda t, y: np.asarray(rhs1(p_i, jnp.float64(t), jnp.asarray(y))), y0[i])
+        if yi is not None:
+            out[i] = yi
+    return out
 
 
 def _diffrax_reference(sub64: Params, t_eval, *, t_final, model, law, reference, basis, rtol, atol, disturbance=None):
@@ -468,7 +483,10 @@ def check_accuracy(
     float64 at rtol/atol. Errors are measured at every grid point (every RK4 step). disturbance:
     "auto" (the batch's gusts and delay; noise off, see the module notes) or None. Returns a
     JSON-able dict: max_pos_error, worst_index (batch index), t_at_max, per-sample maxima,
-    indices, settings.
+    indices, settings. Only samples whose reference stays finite and below ``blowup`` are
+    compared (``n_compared``); the others (a diverging loop has no position error to speak of)
+    are listed in ``not_comparable``, their per-sample maxima NaN; with none comparable,
+    max_pos_error is NaN.
 
     table: the run's own table (``Results.table`` of simulate_batch on this batch): the metrics
     of the checked samples are then recomputed from the tight solution on the same grid and
@@ -508,14 +526,19 @@ def check_accuracy(
                                        blowup=blowup, **kw)
     ref = ref_states[:, :, :3]
     err = np.linalg.norm(rk4 - ref, axis=-1)  # (k, T) Euclidean position error
-    per = np.nanmax(np.where(np.isfinite(err), err, np.inf), axis=1)
-    w = int(np.argmax(per))
+    # comparable: the reference stayed finite and below blowup (a diverging loop has no error to measure)
+    with np.errstate(invalid="ignore"):
+        bounded = np.all(np.isfinite(ref_states), axis=(1, 2)) & (np.nanmax(np.abs(ref_states), axis=(1, 2)) <= blowup)
+    per = np.where(bounded, np.nanmax(np.where(np.isfinite(err), err, np.inf), axis=1), np.nan)
+    w = int(np.nanargmax(per)) if bounded.any() else 0
     kmax = int(np.argmax(np.where(np.isfinite(err[w]), err[w], np.inf)))
     return {
-        "max_pos_error": float(per[w]),
-        "worst_index": int(idx[w]),
-        "t_at_max": float(t_eval[kmax]),
+        "max_pos_error": float(per[w]) if bounded.any() else float("nan"),
+        "worst_index": int(idx[w]) if bounded.any() else None,
+        "t_at_max": float(t_eval[kmax]) if bounded.any() else None,
         "per_sample_max": [float(x) for x in per],
+        "n_compared": int(bounded.sum()),
+        "not_comparable": [int(i) for i in idx[~bounded]],  # the reference diverged (or its solve failed)
         "indices": [int(i) for i in idx],
         "dt": float(dt),
         "n_steps": int(n_steps),

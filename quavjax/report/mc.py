@@ -368,10 +368,19 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
                  f"({c['n_steps']} steps), step-doubling estimate {_fmt(c['est_error'])} m.")
     acc = md.get("accuracy")
     if acc:
-        text += (f" Accuracy measured after the run: the largest position error of RK4 against SciPy DOP853 "
-                 f"(rtol = atol = 1e-12) over {len(acc['indices'])} samples (the stiffest, the least damped and "
-                 f"random ones), at every step, is {_fmt(acc['max_pos_error'])} m (sample {acc['worst_index']}, "
-                 f"t = {_fmt(acc['t_at_max'])} s).")
+        n_cmp = acc.get("n_compared", len(acc["indices"]))
+        nc = acc.get("not_comparable", [])
+        skipped = (f"; {len(nc)} of the {len(acc['indices'])} checked samples diverge in the reference too "
+                   f"(samples {nc[:10]}) and have no position error to measure" if nc else "")
+        if n_cmp:
+            text += (f" Accuracy measured after the run: the largest position error of the run's integrator against "
+                     f"SciPy DOP853 (rtol = atol = 1e-12) over the {n_cmp} checked samples that stay bounded (of the "
+                     f"stiffest, the least damped and random ones), at every step, is {_fmt(acc['max_pos_error'])} m "
+                     f"(sample {acc['worst_index']}, t = {_fmt(acc['t_at_max'])} s){skipped}.")
+        else:
+            text += (f" Accuracy after the run: none of the {len(acc['indices'])} checked samples stays bounded in the "
+                     f"SciPy DOP853 reference, so the run's position error is not measured.")
+            verdicts.append("ACCURACY: not measured (every checked sample diverges in the reference)")
         tc = acc.get("table_check")
         if tc and tc.get("n_compared"):
             text += (f" The table's own values for the {tc['n_compared']} checked samples that stayed bounded were "
