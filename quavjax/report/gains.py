@@ -1,6 +1,6 @@
 """Gain-condition section: the empirical (kappa1, kappa2) map of tracks / bounded / diverged runs
 beside Theorem 1's sufficient region kappa1 > 1/2, kappa2 > 1, per scenario, with rates and
-Clopper-Pearson intervals. Draws; computes nothing new."""
+Clopper-Pearson bounds. Draws; computes nothing new."""
 
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ def section(result, outdir) -> Section:
                 continue
             rows.append([region, d["n"]] + [f"{d[c]['k']} ({d[c]['lo']:.3g} .. {d[c]['hi']:.3g})"
                                             for c in ("tracks", "bounded", "diverged")])
-        tables.append(Table(f"{r.name}: runs per class, with {100 * r.level:g} % Clopper-Pearson intervals on the rate",
+        tables.append(Table(f"{r.name}: runs per class, k (lo .. hi): {100 * r.level:g} % Clopper-Pearson bounds on the "
+                            "rate, each one-sided (lo = 0 at k = 0, hi = 1 at k = n; stats.interval_guarantee)",
                             ["region", "n", "tracks", "bounded", "diverged"], rows))
         if "growth_rate" in t:
             tables.append(_growth_table(r))
