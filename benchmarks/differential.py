@@ -366,8 +366,10 @@ def _finish(name, d, log, p):
         return d, json.load(fh)
 
 
-def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work=None):
-    """Run and compare; returns a JSON-able report with one row per configuration."""
+def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work=None,
+            perturb_seeds=PERTURB_SEEDS):
+    """Run and compare (the envelope with the sign patterns perturb_seeds, each its own
+    process); returns a JSON-able report with one row per configuration."""
     import numpy as np
 
     settings = dict(SETTINGS if settings is None else settings)
@@ -408,13 +410,13 @@ def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work
         first = names[0]
         env_runs = {seed: run_settings(need, {f"{first}-p{seed}": settings[first]}, n, t_final, dt, n_traced,
                                        os.path.join(work, "envelope"), perturb=(seed,), wait=False)
-                    for seed in PERTURB_SEEDS}  # one process per sign pattern, side by side
+                    for seed in perturb_seeds}  # one process per sign pattern, side by side
         env_dirs = {seed: wait() for seed, wait in env_runs.items()}
         for c in need:
             row = rows[configs.index(c)]
             base = row["_tables"][first]
             sensitive = np.zeros(len(base["status"]), bool)
-            for seed in PERTURB_SEEDS:
+            for seed in perturb_seeds:
                 with np.load(os.path.join(env_dirs[seed], f"{name_of(c)}.p{seed}.table.npz")) as z:
                     sensitive |= sample_differs(base, {k: z[k] for k in z.files}, *pair_args(c))[0]
             row["rounding_sensitive"] = np.nonzero(sensitive)[0].tolist()
@@ -425,7 +427,7 @@ def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work
         del row["_tables"]
         row["ok"] = row_ok(row)
     return {"n": n, "t_final": t_final, "dt": dt, "settings": settings, "perturb_ulps": PERTURB_ULPS,
-            "perturb_seeds": list(PERTURB_SEEDS), "rows": rows, "all_ok": all(r["ok"] for r in rows)}
+            "perturb_seeds": list(perturb_seeds), "rows": rows, "all_ok": all(r["ok"] for r in rows)}
 
 
 def row_ok(row):
@@ -475,7 +477,10 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=None)
     ap.add_argument("--t-final", type=float, default=2.0)
     ap.add_argument("--dt", type=float, default=0.01)
-    ap.add_argument("--only", default=None, help="run only configurations whose name contains this")
+    ap.add_argument("--only", default=None, help="run only configurations whose name contains this "
+                    "(comma-separated: any of these)")
+    ap.add_argument("--perturb-seeds", type=int, default=None,
+                    help=f"sign patterns of the rounding envelope (default {len(PERTURB_SEEDS)})")
     ap.add_argument("--setting", action="append", default=[], help="NAME=XLA_FLAGS: an extra setting to compare")
     ap.add_argument("--json", default=None, help="write the report here")
     ns = ap.parse_args(argv)
@@ -485,14 +490,15 @@ def main(argv=None):
         return 0
     configs = covering_matrix() if ns.ci else full_matrix()
     if ns.only:
-        configs = [c for c in configs if ns.only in name_of(c)]
+        configs = [c for c in configs if any(o in name_of(c) for o in ns.only.split(","))]
+    seeds = tuple(range(1, ns.perturb_seeds + 1)) if ns.perturb_seeds else PERTURB_SEEDS
     n = ns.n or (64 if ns.ci else 2048)
     settings = dict(SETTINGS)
     for s in ns.setting:
         k, _, v = s.partition("=")
         settings[k] = {"QUAVJAX_XLA": "0", "XLA_FLAGS": v}
     t0 = time.perf_counter()
-    rep = harness(configs, settings, n=n, t_final=ns.t_final, dt=ns.dt)
+    rep = harness(configs, settings, n=n, t_final=ns.t_final, dt=ns.dt, perturb_seeds=seeds)
     rep["wall_s"] = time.perf_counter() - t0
     print_report(rep)
     if ns.json:
