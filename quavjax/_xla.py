@@ -10,9 +10,11 @@ What quavjax sets, and only before JAX starts its backend (``configure``, called
 
 Both are checked by the differential harness (``benchmarks/differential.py``, run small by
 ``tests/test_xla_settings.py`` on every CI run). On the CI subset (N = 64) every table is the same
-bit for bit with and without them. On the full matrix at N = 256, ynn fusion changes rounding,
-and the full model and the matrix law with dopri5 amplify it on some samples
-(benchmarks/results/differential-full-n256.json).
+bit for bit with and without them. At N = 256 ynn fusion rounds differently, and knife-edge
+samples (mostly the full model with delay or sensor noise) move with it as they move under a
+4-ulp perturbation of their inputs; 129 of 132 configurations agree on every other sample, 3
+keep one sample of 256 each (benchmarks/results/differential-full-n256.json,
+differential-n256-envelope6.json).
 
 What quavjax never sets: ``--xla_cpu_prefer_vector_width=512``. In jaxlib 0.10.2 it miscompiles
 ``jnp.arctan`` (HLO ``atan2(x, broadcast(1))``): the fused kernel calls XLA's CPU intrinsic
