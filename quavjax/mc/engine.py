@@ -755,7 +755,7 @@ def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, stati
         h = hashlib.sha256(f"{st.key} every={every} n_chosen={n_chosen}".encode())
         h.update(np.ascontiguousarray(idx, dtype=np.int64).tobytes())
         trace_key = h.hexdigest()
-    big, specs, paths = None, {}, []
+    big, specs, paths = {}, {}, []
     for c, j0 in enumerate(range(0, m, chunk)):
         j1 = min(j0 + chunk, m)
         part = None if st is None else st.load_trace_part(trace_key, c)
@@ -773,8 +773,6 @@ def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, stati
                 continue
             specs[k] = ((m,) + v.shape[1:], v.dtype)
             if st is None:
-                if big is None:
-                    big = {}
                 if k not in big:
                     big[k] = np.empty((m,) + v.shape[1:], v.dtype)
                 big[k][j0:j1] = v
@@ -786,7 +784,7 @@ def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, stati
                       "process's XLA settings give non-repeatable results", RuntimeWarning, stacklevel=3)
     if st is not None:
         return TraceParts(small, paths, specs, run_key=st.key, trace_key=trace_key)
-    return {**small, **(big or {})}
+    return {**small, **big}
 
 
 def run(spec, n: Optional[int], seed: int, *, base: Optional[Params] = None, **kw) -> Results:
