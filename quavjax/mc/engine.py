@@ -303,6 +303,14 @@ def _host_extras(extras, n):
     return jax.tree.map(np.asarray, extras)
 
 
+def chunk_layout(n: int, chunk_size: int, unit: int) -> tuple[int, int]:
+    """(chunk, n_chunks): balanced chunks, as many as chunk_size asks for, each a whole number of
+    units (block_size x devices), so padding stays below one unit per chunk."""
+    n_chunks = -(-n // chunk_size)
+    chunk = -(-(-(-n // n_chunks)) // unit) * unit
+    return chunk, -(-n // chunk)
+
+
 def _take(tree, idx):
     return jax.tree.map(lambda x: x[idx], tree)
 
@@ -401,6 +409,7 @@ def simulate_batch(
     max_steps: int = 100_000,
     meta: Optional[dict] = None,
     on_chunk=None,
+    _only_chunks=None,
 ) -> Results:
     """Run every sample of a Params batch (leading axis N), streaming metrics.
 
@@ -449,6 +458,9 @@ def simulate_batch(
       Not with sensor noise (a piecewise-constant random input defeats step control); gusts and
       the measurement delay are fine.
     on_chunk: optional callback(chunk_index, n_chunks) after each finished chunk.
+
+    (``_only_chunks``: a campaign worker's share, quavjax/mc/campaign.py: compute only these chunk
+    indices into out_dir, skip those already there, assemble nothing; returns a dict of what it did.)
     """
     t_start = time.perf_counter()
     _xla.warn_if_unconfigured()
@@ -486,12 +498,7 @@ def simulate_batch(
     if isinstance(block_size, bool) or not isinstance(block_size, (int, np.integer)) or block_size < 1:
         raise ValueError(f"block_size must be an int >= 1, got {block_size!r}")
     block = int(min(block_size, n))  # no block larger than the batch
-    unit = block * n_dev
-    # balanced chunks: as many as chunk_size asks for, each a whole number of device blocks,
-    # so padding stays below one unit per chunk
-    n_chunks = -(-n // chunk)
-    chunk = -(-(-(-n // n_chunks)) // unit) * unit
-    n_chunks = -(-n // chunk)
+    chunk, n_chunks = chunk_layout(n, chunk, block * n_dev)
     trace_idx = _trace_indices(save_traces, n)
     if isinstance(worst_traces, bool) or not isinstance(worst_traces, int) or worst_traces < 0:
         raise ValueError(f"worst_traces must be an int >= 0, got {worst_traces!r}")
@@ -546,7 +553,30 @@ def simulate_batch(
         _hash_arrays(h, host_ex)
         _hash_arrays(h, setup)
         st = store.ChunkStore(out_dir, key=h.hexdigest(), n_chunks=n_chunks, config=_json_safe(config))
-        done = st.load_finished()
+        if _only_chunks is None:
+            done = st.load_finished()
+    if _only_chunks is not None:  # a campaign worker: its chunks only, into the shared store
+        if st is None:
+            raise ValueError("_only_chunks needs out_dir (the campaign's shared store)")
+        share_of = [int(i) for i in _only_chunks]
+        bad = [i for i in share_of if not 0 <= i < n_chunks]
+        if bad:
+            raise ValueError(f"chunk indices {bad} are outside this run's 0..{n_chunks - 1}")
+        there = set(st.finished())
+        todo = [i for i in share_of if i not in there]
+        bar = Progress(sum(min((i + 1) * chunk, n) - i * chunk for i in todo), len(todo), n_steps, enabled=progress)
+        pending = launch(todo[0]) if todo else None
+        for j, i in enumerate(todo):
+            out, lo, hi = pending
+            pending = launch(todo[j + 1]) if j + 1 < len(todo) else None
+            cols = {k: np.concatenate([np.asarray(o[k]) for o in out])[: hi - lo] for k in names}
+            (bar.warm if j == 0 else bar.update)(hi - lo)
+            st.write(i, {**cols, "sample_index": np.arange(lo, hi, dtype=np.int64)})
+            if on_chunk is not None:
+                on_chunk(i, n_chunks)
+        bar.close()
+        return {"computed": todo, "already_there": [i for i in share_of if i in there], "n_chunks": n_chunks,
+                "chunk": chunk, "key": st.key, "wall_s": time.perf_counter() - t_start}
 
     todo = [i for i in range(n_chunks) if i not in done]
     bar = Progress(n, n_chunks, n_steps, enabled=progress)
@@ -642,6 +672,7 @@ def simulate_batch(
     res = Results(table=table, traces=traces, metadata=metadata)
     if st is not None:
         res.to_npz(os.path.join(out_dir, "results.npz"))
+        res.to_parquet(os.path.join(out_dir, "results.parquet"), traces=False)  # traces: to_npz wrote them
     return res
 
 
