@@ -4,7 +4,7 @@ metrics (chunked, sharded over local devices, resumable), result tables and summ
 from .accuracy import check_accuracy, choose_dt
 from .engine import STATUS_NAMES, run, simulate_batch
 from .metrics import Ctx, Metric, default_metrics
-from .results import Results, column_stats, format_summary, load_results, summary
+from .results import Results, column_stats, column_unit, format_summary, load_results, summary
 from .sampling import sample
 from .spec import Dist, FieldSpec, UncertaintySpec
 
@@ -19,6 +19,7 @@ __all__ = [
     "check_accuracy",
     "choose_dt",
     "column_stats",
+    "column_unit",
     "default_metrics",
     "format_summary",
     "load_results",
