@@ -32,7 +32,7 @@ def _batch(n=6):
 def run_dir(tmp_path_factory):
     """A small simulate_batch with an out_dir (the engine writes results.npz and results.parquet),
     every registered metric, and traces kept as part files beside the table."""
-    d = tmp_path_factory.mktemp("run")
+    d = tmp_path_factory.mktemp("readme") / "run1"  # the README's folder name
     res = mc.simulate_batch(_batch(), **KW, metrics=sorted(metrics_mod.REGISTRY), save_traces=2,
                             out_dir=str(d), meta={"seed": 3})
     return d, res
@@ -92,14 +92,19 @@ def test_engine_writes_parquet_beside_npz_and_the_one_liners(run_dir, monkeypatc
     d, res = run_dir
     assert (d / "results.npz").is_file() and (d / "results.parquet").is_file()
     assert not list(d.glob("*.tmp-*"))
-    monkeypatch.chdir(d)
+    monkeypatch.chdir(d.parent)
     # the README's one-liners, as written there
-    df = pd.read_parquet("results.parquet")
-    dl = pl.read_parquet("results.parquet")
-    unit = pq.read_schema("results.parquet").field("max_e1").metadata[b"unit"]
-    meta = json.loads(pq.read_schema("results.parquet").metadata[b"quavjax"])
+    df = pd.read_parquet("run1/results.parquet")
+    dl = pl.read_parquet("run1/results.parquet")
+    field_md = pq.read_schema("run1/results.parquet").field("max_e1").metadata
+    meta = json.loads(pq.read_schema("run1/results.parquet").metadata[b"quavjax"])
+    codes = json.loads(pq.read_schema("run1/results.parquet").metadata[b"quavjax.status_codes"])
+    back = mc.load_results("run1/results.parquet")
 
-    assert unit == b"m"
+    assert field_md == {b"description": b"max ||e1|| over the run", b"unit": b"m"}
+    assert codes == {"0": "ok", "1": "diverged", "2": "non-finite", "3": "unfinished"}
+    _same_tables(back.table, res.table)
+    monkeypatch.chdir(d)
     assert list(df.columns) == list(res.table) == dl.columns and len(df) == len(dl) == res.n == 6
     for k, v in res.table.items():
         assert df[k].dtype == v.dtype, k  # float32 stays float32, status int8, ...
