@@ -146,6 +146,7 @@ def _cli(args, env, cwd, timeout=180):
         ("uncertainty.fields.m.high=0.1", "uncertainty.fields.m"),  # empty range (low 0.4 > high 0.1)
         ("mc.out_dir=README.md/x", "mc.out_dir"),  # a folder under a regular file (OSError before)
         ("mc.n_samples=1000000000000", "mc.n_samples"),  # more memory than the machine has (MemoryError before)
+        ("mc.launcher=pbs", "mc.launcher"),  # a campaign launcher submitit does not offer here
     ],
 )
 def test_cli_bad_input_one_message_no_report(override, key, cache_env, tmp_path):

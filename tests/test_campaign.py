@@ -66,6 +66,9 @@ def test_campaign_killed_worker_rerun_bitwise(tmp_path):
     assert not set(first) & set(second)
     assert all(w["state"] == "done" for w in s1["workers"]) and s1["samples_done"] == len(missing) * CHUNK
     assert res.metadata["timing"]["chunks_computed"] == 0  # the gather computes nothing
+    launches = res.metadata["campaign"]["launches"]
+    assert [ln["launch"] for ln in launches] == ["launch_0", "launch_1"]
+    assert launches[0]["workers"][0]["state"] == "lost"
     assert not os.path.exists(os.path.join(out, "campaign.json"))  # the launcher's claim released
 
     ref = mc.run(SPEC, N, SEED, progress=False, **KW)  # one process, default chunking and devices
@@ -119,3 +122,22 @@ def test_worker_devices_keep_the_layout():
     c = campaign.plan(SPEC, 10_000, 0, out_dir="/tmp/x", chunk_size=5000, block_size=1000)
     assert (c.chunk, c.n_chunks) == (5000, 2)  # 5 blocks: only 1 or 5 devices
     assert [campaign.worker_devices(c, a) for a in (2, 4, 5, 8)] == [1, 1, 5, 5]
+
+
+def test_campaign_from_the_command_line(tmp_path):
+    """``mc.workers=2``: the same table as the in-process command, and the campaign recorded."""
+    env = dict(os.environ, MPLBACKEND="Agg")
+    base = ["experiment=robustness", "mc.n_samples=2048", "integrator.t_final=1", "mc.check_accuracy=0",
+            "mc.save_traces=4", "mc.worst_traces=0", "mc.chunk_size=1024"]
+    tables = {}
+    for w in (0, 2):
+        run = tmp_path / f"w{w}"
+        r = subprocess.run([sys.executable, "-m", "quavjax", *base, f"mc.workers={w}", f"hydra.run.dir={run}"],
+                           capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+        assert r.returncode == 0, r.stderr[-3000:]
+        tables[w] = mc.load_results(str(run / "mc_results.npz"))
+    assert (tmp_path / "w2" / "campaign" / "manifest.json").exists()
+    camp = tables[2].metadata["campaign"]
+    assert camp["n_chunks"] == 2 and [w["state"] for w in camp["launches"][0]["workers"]] == ["done", "done"]
+    for k, v in tables[0].table.items():
+        assert np.array_equal(v, tables[2].table[k], equal_nan=True), k

@@ -341,7 +341,23 @@ def _run_mc(ctx: Context):
         meta["dt_choice"] = {"tol": tol, "dt": info.dt, "n_steps": info.n_steps, "est_error": info.est_error}
     kw.update(chunk_size=m["chunk_size"], save_traces=m["save_traces"], worst_traces=m["worst_traces"],
               out_dir=m["out_dir"], progress=ctx.cfg["progress"], meta=meta)
-    results = ctx.call(mc.simulate_batch, batch, _analysis="robustness", **kw, **adaptive, **ctx.options("robustness"))
+    if m["workers"]:  # one campaign over submitit workers sharing one chunk store, then gathered here
+        import os
+
+        from quavjax.mc import campaign
+
+        takes = inspect.signature(mc.simulate_batch).parameters
+        ckw = {k: v for k, v in {**kw, **adaptive, **ctx.options("robustness")}.items()
+               if k in takes and k not in ("out_dir", "meta", "chunk_size")}
+        out = m["out_dir"] or os.path.join(ctx.outdir, "campaign")
+        log.info("campaign: %d samples by %d %s workers into %s", m["n_samples"], m["workers"], m["launcher"], out)
+        results = campaign.run_campaign(spec, m["n_samples"], m["seed"], base=ctx.params, out_dir=out,
+                                        workers=m["workers"], executor=m["launcher"],
+                                        executor_options=dict(m["executor"]), chunk_size=m["chunk_size"], **ckw)
+        results.metadata["meta"].update(meta)
+    else:
+        results = ctx.call(mc.simulate_batch, batch, _analysis="robustness", **kw, **adaptive,
+                           **ctx.options("robustness"))
     if m["check_accuracy"]:  # the achieved error, measured after the run against a tight solve
         extra = ({"integrator": "dopri5", "integrator_rtol": adaptive["rtol"]} if adaptive
                  else {"compensated": kw["compensated"]})
@@ -381,6 +397,7 @@ def _robustness(ctx: Context) -> Output:
     results = ctx.mc_results()
     results.metadata["params_replaced_by_uncertainty"] = _params_replaced(ctx)  # said loudly in the section
     results.to_npz(os.path.join(ctx.outdir, "mc_results.npz"))
+    results.to_parquet(os.path.join(ctx.outdir, "mc_results.parquet"), traces=False)  # traces: to_npz wrote them
     ropts = ctx.report_options("robustness")
     sec = _section_or_fail(rmc, results, ctx.outdir, "robustness", **ropts)
     skw = {k: ropts[k] for k in ("tol", "metric") if k in ropts}

@@ -106,6 +106,11 @@ class McCfg:
     #                                with the same inputs resumes from it (nothing recomputed)
     check_accuracy: int = 8  # after the run, this many samples (stiffest, least damped, random)
     #                          against SciPy DOP853 at 1e-12: the achieved error is reported (0: off)
+    workers: int = 0  # > 0: one campaign computed by this many submitit workers into one chunk store
+    #                   (mc.out_dir, default <run dir>/campaign), then gathered (quavjax.mc.campaign)
+    launcher: str = "local"  # the workers' submitit executor: local (processes here) or slurm
+    executor: Dict[str, Any] = field(default_factory=dict)  # its update_parameters, e.g.
+    #                   {slurm_partition: gpu, timeout_min: 120, gpus_per_node: 1, cpus_per_task: 8}
 
 
 @dataclasses.dataclass
@@ -297,6 +302,12 @@ def _check_mc(d: dict) -> dict:
     _int("mc.check_accuracy", d["check_accuracy"], 0, what=" (samples checked)")
     if d.get("out_dir") is not None and not isinstance(d["out_dir"], str):
         raise ConfigError(f"mc.out_dir must be a folder name or null, got {d['out_dir']!r}")
+    _int("mc.workers", d["workers"], 0, what=" (0: in this process)")
+    if d["launcher"] not in ("local", "slurm"):
+        raise ConfigError(f"mc.launcher must be 'local' or 'slurm', got {d['launcher']!r}"
+                          f"{did_you_mean(str(d['launcher']), ('local', 'slurm'))}")
+    if not isinstance(d["executor"], dict):
+        raise ConfigError(f"mc.executor must be a mapping of submitit parameters, got {d['executor']!r}")
     return d
 
 

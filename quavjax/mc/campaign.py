@@ -203,12 +203,7 @@ def _launches(out_dir: str) -> list[str]:
     return sorted((d for d in os.listdir(root) if d.startswith("launch_")), key=lambda d: int(d.split("_")[1]))
 
 
-def status(out_dir: str) -> dict:
-    """The latest launch's workers as they last reported (their w<k>.json files), and totals."""
-    launches = _launches(out_dir)
-    if not launches:
-        return {"launch": None, "workers": [], "samples": 0, "samples_done": 0, "rate": None, "eta_s": None}
-    folder = os.path.join(out_dir, "workers", launches[-1])
+def _workers(folder: str) -> list[dict]:
     ws = []
     for f in sorted(os.listdir(folder)):
         if f.startswith("w") and f.endswith(".json"):
@@ -216,7 +211,15 @@ def status(out_dir: str) -> dict:
                 ws.append(_read_json(os.path.join(folder, f)))
             except (OSError, json.JSONDecodeError):
                 pass
-    ws.sort(key=lambda w: w["worker"])
+    return sorted(ws, key=lambda w: w["worker"])
+
+
+def status(out_dir: str) -> dict:
+    """The latest launch's workers as they last reported (their w<k>.json files), and totals."""
+    launches = _launches(out_dir)
+    if not launches:
+        return {"launch": None, "workers": [], "samples": 0, "samples_done": 0, "rate": None, "eta_s": None}
+    ws = _workers(os.path.join(out_dir, "workers", launches[-1]))
     rates = [w["rate"] for w in ws if w.get("rate") and w.get("state") == "running"]
     total, done = sum(w["samples"] for w in ws), sum(w["samples_done"] for w in ws)
     rate = sum(rates) if rates else None
@@ -272,7 +275,14 @@ def run_campaign(spec, n: int, seed: int, *, out_dir: str, workers: int = 2, exe
         missing = _missing(c, store)
         if missing:
             _launch_and_wait(c, store, missing, workers, executor, executor_options, progress, poll_s, on_submit)
-        return engine.run(c.spec, c.n, c.seed, **_run_kw(c, progress=False))
+        res = engine.run(c.spec, c.n, c.seed, **_run_kw(c, progress=False))
+        res.metadata["campaign"] = {
+            "out_dir": c.out_dir, "chunk": c.chunk, "n_chunks": c.n_chunks,
+            "executor": executor if isinstance(executor, str) else type(executor).__name__,
+            "launches": [{"launch": name, "workers": [
+                {k: w.get(k) for k in ("worker", "host", "pid", "state", "computed", "rate", "error")}
+                for w in _workers(os.path.join(c.out_dir, "workers", name))]} for name in _launches(c.out_dir)]}
+        return res
     finally:
         try:
             os.remove(lock)
