@@ -328,15 +328,19 @@ class BoundMetric:
 # ----------------------------------------------------------------------------- the driver
 
 
-def run_metrics(params_batch, setup_args, metrics, extras, *, t_final, dt, model, law, compensated=False):
+def run_metrics(params_batch, setup_args, metrics, extras, *, t_final, dt, model, law, compensated=False,
+                bar=None):
     """Run the batch through quavjax.mc.simulate_batch with these metrics; returns its table
-    (a dict of NumPy arrays with the sample axis; 'status' 0 = ok)."""
+    (a dict of NumPy arrays with the sample axis; 'status' 0 = ok). bar: a
+    quavjax.mc.progress.Progress fed after each chunk (None: no progress)."""
     from ..mc.engine import simulate_batch
+    from ..mc.progress import chunk_feed
 
+    n = int(np.shape(params_batch.kappa1)[0])
     res = simulate_batch(
         params_batch, t_final=t_final, dt=dt, model=model, law=law, reference=setup_args["reference"],
         basis=setup_args["basis"], metrics=list(metrics), extras=extras, progress=False,
-        compensated=compensated,
+        compensated=compensated, on_chunk=None if bar is None else chunk_feed(bar, n),
     )
     return res.table
 
@@ -518,6 +522,7 @@ def run_bound_check(
     max_counterexample_traces: int = 5,
     c_override=None,
     compensated: bool = False,
+    progress=None,
 ) -> BoundCheckResult:
     """Check Theorem 1 on one sample or a batch (see the module docstring).
 
@@ -532,7 +537,13 @@ def run_bound_check(
     c_override: (for tests / what-ifs) a scalar or (N, C) array replacing c in every check,
         e.g. a too-small c to see the check fire.
     n_traces: samples (the first ones) whose trace is re-simulated for the figures.
+    progress: one line on stderr over both passes' runs (samples/s, sample-steps/s, ETA), updated
+    per chunk; None (default) when stderr is a terminal, True forced, False off
+    (quavjax.mc.progress).
     """
+    from ..mc.progress import make_progress, progress_enabled
+
+    progress_enabled(progress)  # refuse a bad value before any work
     check_choice("model", model, plant.MODELS)
     if law != "scalar":
         raise ValueError(f"law must be 'scalar' for the bound check (Theorem 1 covers the scalar law), got {law!r}")
@@ -569,12 +580,13 @@ def run_bound_check(
     setup = make_setup(reference, basis, 0.0)
     setup_args = dict(reference=setup.reference, basis=setup.basis)
     C = len(psi_choices)
+    bar = make_progress(progress, N * (2 if box is None else 1), label="bound_check", n_steps=n_steps)
 
     # ---- Omega points and the fits (pass 1 for "visited")
     if box is None:
         n_keep = n_steps // omega_every + 1
         res1 = run_metrics(pb, setup_args, (ChiCollector(omega_every, n_keep),), None,
-                           t_final=t_final, dt=dt, model=model, law=law, compensated=compensated)
+                           t_final=t_final, dt=dt, model=model, law=law, compensated=compensated, bar=bar)
         chis = jnp.asarray(res1["chi"], dtype)  # (N, n_keep, 6)
         mask = jnp.all(jnp.isfinite(chis), -1)
         chis = jnp.where(mask[..., None], chis, 0.0)
@@ -605,7 +617,8 @@ def run_bound_check(
     extras = BoundExtras(setup_b, a, psi_star, Psis, c_env, box_low, box_high)
     metric = BoundMetric(model=model, law=law, tail_frac=float(tail_frac))
     res2 = run_metrics(pb, setup_args, (metric,), extras, t_final=t_final, dt=dt, model=model, law=law,
-                       compensated=compensated)
+                       compensated=compensated, bar=bar)
+    bar.close()
     r = {k[3:]: np.asarray(v) for k, v in res2.items() if k.startswith("bc_")}
     status = np.asarray(res2["status"])
 

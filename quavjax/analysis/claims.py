@@ -29,8 +29,9 @@ import numpy as np
 from .. import basis as rbf
 from .. import stats
 from ..integrate import make_step
+from ..mc.progress import chunk_feed, make_progress, progress_enabled
 from ..params import broadcast_batch, paper_params
-from ..sim import initial_state, make_setup, signals_and_rate, simulate
+from ..sim import initial_state, make_setup, signals_and_rate, simulate, steps_for
 
 __all__ = ["NNActivity", "ClaimsResult", "measure_computation", "measure_amplitude", "measure_activity",
            "run_claims"]
@@ -55,11 +56,13 @@ def _program(params, setup, *, law, dt, n_steps):
 
 
 def measure_computation(counts: Sequence[int] = (16, 64, 256, 1024, 4096), *, n_steps: int = 2000,
-                        dt: float = 1e-3, repeats: int = 5, batch: int = 1) -> dict:
+                        dt: float = 1e-3, repeats: int = 5, batch: int = 1, progress=None) -> dict:
     """Per law and neuron count P: median wall time per step (after compiling), XLA's memory
     analysis of the compiled run (temp / argument / output bytes), the adaptive-state size and
     XLA's flop estimate of one step. batch > 1 vmaps the run over copies of the paper's case.
-    Returns a dict of NumPy arrays indexed [law, count]."""
+    Returns a dict of NumPy arrays indexed [law, count]. progress: a line on stderr per finished
+    (law, count) program (quavjax.mc.progress; written outside the timed calls)."""
+    progress_enabled(progress)
     counts = [int(c) for c in counts]
     if not counts or min(counts) < 1:
         raise ValueError(f"counts must be positive ints, got {counts}")
@@ -73,6 +76,7 @@ def measure_computation(counts: Sequence[int] = (16, 64, 256, 1024, 4096), *, n_
                                                    "out_bytes", "state_floats", "flops_per_step", "compile_s")}
     p = paper_params()
     pb = broadcast_batch(p, batch) if batch > 1 else p
+    bar = make_progress(progress, len(laws) * len(counts), label="claims computation", unit="programs")
     for j, P in enumerate(counts):
         setup = make_setup(None, rbf.paper_basis(P), 0.0)
         for i, law in enumerate(laws):
@@ -105,6 +109,8 @@ def measure_computation(counts: Sequence[int] = (16, 64, 256, 1024, 4096), *, n_
             out["s_per_step"][i, j] = float(np.median(times)) / n_steps
             out["s_per_step_min"][i, j] = float(np.min(times)) / n_steps
             out["state_floats"][i, j] = 6 + (1 if law == "scalar" else 3 * P)
+            bar.update(1)  # each program compiles: none is "warm", all count in the rate
+    bar.close()
     out["counts"] = np.asarray(counts)
     out["laws"] = laws
     out["config"] = dict(n_steps=n_steps, dt=dt, repeats=repeats, batch=batch, device=str(jax.devices()[0]),
@@ -161,9 +167,10 @@ def _prepend_paper(pb):
 
 
 def measure_amplitude(n_samples: int = 64, seed: int = 0, *, t_final: float = 20.0, dt: float = 1e-3,
-                      basis=None, reference=None, save_every: int = 10) -> dict:
+                      basis=None, reference=None, save_every: int = 10, progress=None) -> dict:
     """psi_hat vs ||W_hat||_F: the paper's case (traces of both laws) and n_samples draws (row 0
-    of the table is the paper's case)."""
+    of the table is the paper's case). progress: a line on stderr over both laws' runs."""
+    progress_enabled(progress)
     from ..mc.engine import simulate_batch
     from ..mc.metrics import FinalE1, MaxAdapt, UltimateE1
 
@@ -175,12 +182,16 @@ def measure_amplitude(n_samples: int = 64, seed: int = 0, *, t_final: float = 20
                  e1_matrix=np.linalg.norm(np.asarray(tr_m.e1), axis=-1))
     pb = _prepend_paper(_draw(n_samples, seed)) if n_samples > 0 else jax.tree.map(lambda x: jnp.asarray(x)[None], p)
     cols = {}
+    N = int(np.shape(pb.kappa1)[0])
+    bar = make_progress(progress, 2 * N, label="claims amplitude", n_steps=steps_for(t_final, dt))
     for law in ("scalar", "matrix"):
         r = simulate_batch(pb, t_final=t_final, dt=dt, law=law, basis=basis, reference=reference,
-                           metrics=[MaxAdapt(), FinalE1(), UltimateE1()], progress=False)
+                           metrics=[MaxAdapt(), FinalE1(), UltimateE1()], progress=False,
+                           on_chunk=chunk_feed(bar, N))
         t = r.table
         cols[law] = dict(max_adapt=np.asarray(t["max_adapt"], float), final_e1=np.asarray(t["final_e1"], float),
                          ultimate_e1=np.asarray(t["ultimate_e1"], float), status=np.asarray(t["status"]))
+    bar.close()
     ok = (cols["scalar"]["status"] == 0) & (cols["matrix"]["status"] == 0)
     table = dict(
         psi_hat_max=cols["scalar"]["max_adapt"], W_max=cols["matrix"]["max_adapt"],
@@ -204,10 +215,11 @@ def measure_amplitude(n_samples: int = 64, seed: int = 0, *, t_final: float = 20
 def measure_activity(widths: Sequence[float] = (0.5, 1.0, 2.0, 4.0, 8.0),
                      placements: Sequence[tuple] = ((-9.0, 9.0), (-3.0, 3.0), (-20.0, 20.0), (-5.0, 5.0)),
                      *, count: int = 16, n_samples: int = 32, seed: int = 0, t_final: float = 20.0,
-                     dt: float = 1e-3, reference=None, active: float = 0.01) -> dict:
+                     dt: float = 1e-3, reference=None, active: float = 0.01, progress=None) -> dict:
     """NN activity per (width, centre range): peak/mean of gamma psi_hat ||varpi||^2 / kappa2 and
     the active fraction, for the paper's case (row 0) and n_samples draws. Arrays indexed
-    [width, placement, sample]."""
+    [width, placement, sample]. progress: a line on stderr over all (width, placement) runs."""
+    progress_enabled(progress)
     from ..mc.engine import simulate_batch
     from ..mc.metrics import UltimateE1
 
@@ -222,13 +234,16 @@ def measure_activity(widths: Sequence[float] = (0.5, 1.0, 2.0, 4.0, 8.0),
     N = n_samples + 1
     shape = (len(widths), len(placements), N)
     out = {k: np.full(shape, np.nan) for k in ("nn_peak_rel", "nn_mean_rel", "nn_active_frac", "S_peak", "ultimate_e1")}
+    bar = make_progress(progress, len(widths) * len(placements) * N, label="claims activity",
+                        n_steps=steps_for(t_final, dt))
     for i, w in enumerate(widths):
         for j, (lo, hi) in enumerate(placements):
             b = rbf.paper_basis(count, lo, hi, w)
             r = simulate_batch(pb, t_final=t_final, dt=dt, law="scalar", basis=b, reference=reference,
-                               metrics=[NNActivity(active), UltimateE1()], progress=False)
+                               metrics=[NNActivity(active), UltimateE1()], progress=False, on_chunk=chunk_feed(bar, N))
             for k in out:
                 out[k][i, j] = np.where(np.asarray(r.table["status"]) == 0, np.asarray(r.table[k], float), np.nan)
+    bar.close()
     out["widths"] = np.asarray(widths)
     out["placements"] = np.asarray(placements)
     out["config"] = dict(count=count, n_samples=n_samples, seed=seed, t_final=t_final, dt=dt, active=active)
@@ -302,14 +317,18 @@ class ClaimsResult:
 def run_claims(*, counts=(16, 64, 256, 1024, 4096), n_steps_timing: int = 2000, repeats: int = 5,
                timing_batch: int = 1, n_samples: int = 64, seed: int = 0, t_final: float = 20.0, dt: float = 1e-3,
                widths=(0.5, 1.0, 2.0, 4.0, 8.0), placements=((-9.0, 9.0), (-3.0, 3.0), (-20.0, 20.0), (-5.0, 5.0)),
-               activity_samples: int = 32, parts=("computation", "amplitude", "activity")) -> ClaimsResult:
-    """All three claim checks (any subset via `parts`)."""
+               activity_samples: int = 32, parts=("computation", "amplitude", "activity"),
+               progress=None) -> ClaimsResult:
+    """All three claim checks (any subset via `parts`). progress: a line on stderr per part
+    (None, default: when stderr is a terminal; True forced; False off; quavjax.mc.progress)."""
+    progress_enabled(progress)
     for p in parts:
         if p not in ("computation", "amplitude", "activity"):
             raise ValueError(f"parts: unknown part {p!r}; allowed computation, amplitude, activity")
-    comp = measure_computation(counts, n_steps=n_steps_timing, repeats=repeats, batch=timing_batch) \
-        if "computation" in parts else None
-    amp = measure_amplitude(n_samples, seed, t_final=t_final, dt=dt) if "amplitude" in parts else None
-    act = measure_activity(widths, placements, n_samples=activity_samples, seed=seed, t_final=t_final, dt=dt) \
-        if "activity" in parts else None
+    comp = measure_computation(counts, n_steps=n_steps_timing, repeats=repeats, batch=timing_batch,
+                               progress=progress) if "computation" in parts else None
+    amp = measure_amplitude(n_samples, seed, t_final=t_final, dt=dt, progress=progress) \
+        if "amplitude" in parts else None
+    act = measure_activity(widths, placements, n_samples=activity_samples, seed=seed, t_final=t_final, dt=dt,
+                           progress=progress) if "activity" in parts else None
     return ClaimsResult(comp, amp, act)

@@ -240,6 +240,7 @@ def run_gain_conditions(
     name: Optional[str] = None,
     chunk_size: Optional[int] = None,
     draws: Optional[dict] = None,
+    progress=None,
 ) -> GainResult:
     """Sample gains across and below Theorem 1's region and classify each run (module doc).
 
@@ -251,8 +252,13 @@ def run_gain_conditions(
     (n,); K, p0, v0: (n, 3)), e.g. to re-run one reported draw; the others are drawn as without it.
     rate_tol [1/s], rate_start: the growth test (module doc): diverged if the growth rate of
     perturbations over [rate_start t_final, t_final] exceeds rate_tol.
+    progress: a line on stderr over the batch's chunks (samples/s, sample-steps/s, ETA); None
+    (default) when stderr is a terminal, True forced, False off, or a quavjax.mc.progress.Progress
+    to count into (run_gain_study: one line over all scenarios).
     """
     from ..mc.engine import simulate_batch
+    from ..mc.progress import chunk_feed, make_progress, progress_enabled
+    from ..sim import steps_for
     from .. import disturbance as dist_mod
     from ..mc.metrics import FinalE1, GrowthRate, MaxAdapt, MaxE1, MaxNN, TimeUzNonpos, UltimateE1
 
@@ -281,6 +287,7 @@ def run_gain_conditions(
         raise ValueError(f"rate_tol must be finite and >= 0, got {rate_tol}")
     if not (0 <= rate_start < 1):
         raise ValueError(f"rate_start must lie in [0, 1), got {rate_start}")
+    progress_enabled(progress)  # refuse a bad value before any work
 
     rng = np.random.default_rng(seed)
     k1 = rng.uniform(*k1r, n)
@@ -308,11 +315,13 @@ def run_gain_conditions(
     spec = dist_mod.spec_for(pb, dt)
     rate_metric = GrowthRate.for_run(model=model, law=law, reference=reference, basis=basis, disturbance=spec,
                                      start_frac=rate_start)
-    res = simulate_batch(pb, t_final=t_final, dt=dt, model=model, law=law, reference=reference, basis=basis,
-                         disturbance=spec,
-                         metrics=[MaxE1(), FinalE1(), UltimateE1(fraction=tail), MaxAdapt(), MaxNN(), TimeUzNonpos(),
-                                  WindowMaxE1(1.0 - 2.0 * tail, 1.0 - tail), rate_metric],
-                         progress=False, chunk_size=chunk_size)
+    with make_progress(progress, n, label="gain_conditions" + (f" {name}" if name else ""),
+                       n_steps=steps_for(t_final, dt)) as bar:
+        res = simulate_batch(pb, t_final=t_final, dt=dt, model=model, law=law, reference=reference, basis=basis,
+                             disturbance=spec,
+                             metrics=[MaxE1(), FinalE1(), UltimateE1(fraction=tail), MaxAdapt(), MaxNN(),
+                                      TimeUzNonpos(), WindowMaxE1(1.0 - 2.0 * tail, 1.0 - tail), rate_metric],
+                             progress=False, chunk_size=chunk_size, on_chunk=chunk_feed(bar, n))
     t = res.table
     status = np.asarray(t["status"])
     ult = np.asarray(t["ultimate_e1"], float)
@@ -365,12 +374,21 @@ SCENARIOS = {
 }
 
 
-def run_gain_study(n: int = 512, seed: int = 0, scenarios=None, **kw) -> list:
-    """The three scenarios of the issue (SCENARIOS), each a GainResult, same draws per seed."""
+def run_gain_study(n: int = 512, seed: int = 0, scenarios=None, progress=None, **kw) -> list:
+    """The three scenarios of the issue (SCENARIOS), each a GainResult, same draws per seed.
+    progress: one line over all scenarios' samples (run_gain_conditions)."""
+    import inspect
+
+    from ..mc.progress import make_progress
+    from ..sim import steps_for
+
     scenarios = SCENARIOS if scenarios is None else scenarios
     out = []
-    for name, sc in scenarios.items():
-        args = dict(kw)
-        args.update(sc)
-        out.append(run_gain_conditions(n, seed, name=name, **args))
+    default = inspect.signature(run_gain_conditions).parameters
+    n_steps = steps_for(kw.get("t_final", default["t_final"].default), kw.get("dt", default["dt"].default))
+    with make_progress(progress, n * len(scenarios), label="gain_conditions", n_steps=n_steps) as bar:
+        for name, sc in scenarios.items():
+            args = dict(kw)
+            args.update(sc)
+            out.append(run_gain_conditions(n, seed, name=name, progress=bar, **args))
     return out

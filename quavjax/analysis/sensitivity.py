@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..mc.progress import make_progress, progress_enabled
 from ..mc.sampling import sobol_points
 from ..params import VECTOR_FIELDS, Params, field_names, paper_params
 from ..sim import check_choice
@@ -276,6 +277,24 @@ def local_sensitivity(base: Params, ctx, cfg, metric: str, weights, fields=None)
     return LocalSensitivity(tuple(names), nom, der, el, value)
 
 
+def _evaluate_chunks(z, bx, base, ctx, w, cfg, metric, chunk, bar):
+    """objective.evaluate_unit(z, ..., chunk=chunk) one chunk at a time, bar fed after each:
+    every call hands evaluate_unit exactly the padded chunk it would build itself (same size,
+    same padding rows), so the values are its own, bit for bit."""
+    z = np.asarray(z)
+    m, d = z.shape
+    c = max(1, min(chunk, m))
+    out = []
+    for s in range(0, m, c):
+        zc = z[s:s + c]
+        pad = c - zc.shape[0]
+        if pad:
+            zc = np.concatenate([zc, np.full((pad, d), 0.5)])
+        out.append(ob.evaluate_unit(zc, bx, base, ctx, w, cfg, metric, chunk=c)[: c - pad])
+        (bar.warm if s == 0 else bar.update)(c - pad)
+    return np.concatenate(out)
+
+
 def run_sensitivity(
     params: Optional[Params] = None,
     *,
@@ -300,14 +319,18 @@ def run_sensitivity(
     weights: Optional[dict] = None,
     local_fields: Optional[Sequence[str]] = None,
     chunk: int = 1024,
+    progress=None,
 ) -> SensitivityResult:
     """Sobol indices (first order, total, with intervals) of `metric` over `box`
     (default: K in [0, 1]^3, m in [0.4, 0.6], wind in [-1, 1]^3 m/s^2, v0 in [0, 1]^3), grouped
     per field (per_axis=False) or per factor, plus local elasticities at `base` (the paper's point).
     n rows in all, split over `replicates` independent scrambled Sobol sets (n / replicates a
     power of 2 keeps each a net); interval "auto" = Student-t over the replicates (jackknife)
-    where replicates >= 2, percentile bootstrap over rows (n_boot resamples) where 1."""
+    where replicates >= 2, percentile bootstrap over rows (n_boot resamples) where 1.
+    progress: a line on stderr over the n (k + 2) runs (samples/s, ETA), updated per chunk;
+    None (default) when stderr is a terminal, True forced, False off (quavjax.mc.progress)."""
     check_choice("metric", metric, SENSITIVITY_METRICS)
+    progress_enabled(progress)  # refuse a bad value before any work
     for name, v, lo in (("n", n, 4), ("n_boot", n_boot, 10), ("chunk", chunk, 1)):
         if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -332,7 +355,11 @@ def run_sensitivity(
     ctx = ob.make_context(reference, basis, psi_star, sup_eps, disturbance=dspec)
     w = ob.make_weights(**(weights or {}))
     groups = bx.groups(per_axis)
-    fun = lambda z: ob.evaluate_unit(z, bx, base, ctx, w, cfg, metric, chunk=chunk)  # noqa: E731
+
+    def fun(z):
+        with make_progress(progress, len(z), label="sensitivity", unit="samples") as bar:
+            return _evaluate_chunks(z, bx, base, ctx, w, cfg, metric, chunk, bar)
+
     sob = sobol_indices(fun, bx.dim, n, groups=[g for _, g in groups], names=[g for g, _ in groups],
                         seed=seed, n_boot=n_boot, conf=conf, replicates=replicates, interval=interval)
     loc = local_sensitivity(base, ctx, cfg, metric, w, local_fields)

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..mc.progress import make_progress, part_length, progress_enabled
 from ..params import Params, field_names, paper_params
 from ..sim import check_choice
 from ..theory import rate_a
@@ -101,14 +102,27 @@ def _batch_costs(theta, batch, ctx, w, *, gains, cfg):
     return jax.vmap(one)(batch)
 
 
-@functools.partial(jax.jit, static_argnames=("gains", "cfg", "objective", "n_iters"))
-def _optimise(theta0, lo, hi, lr, batch, ctx, w, temperature, *, gains, cfg, objective, n_iters):
+def _optimiser(lr):
+    return optax.apply_if_finite(optax.adam(lr), max_consecutive_errors=10**9)
+
+
+def _loss_fn(batch, ctx, w, temperature, gains, cfg, objective):
     def loss(theta):
         c, _ = _batch_costs(theta, batch, ctx, w, gains=gains, cfg=cfg)
         return _agg(c, objective, temperature)
 
-    opt = optax.apply_if_finite(optax.adam(lr), max_consecutive_errors=10**9)
-    vg = jax.value_and_grad(loss)
+    return loss
+
+
+def _opt_init(theta0, lr):
+    """The optimiser's carry before the first step: theta, optimiser state, best loss and theta."""
+    return (theta0, _optimiser(lr).init(theta0), jnp.asarray(jnp.inf, theta0.dtype), theta0)
+
+
+def _opt_scan(carry, lo, hi, lr, batch, ctx, w, temperature, gains, cfg, objective, n_iters):
+    """n_iters projected Adam steps: (carry, per-iteration (training loss, skipped))."""
+    opt = _optimiser(lr)
+    vg = jax.value_and_grad(_loss_fn(batch, ctx, w, temperature, gains, cfg, objective))
 
     def body(carry, _):
         theta, state, best_l, best_t = carry
@@ -121,11 +135,52 @@ def _optimise(theta0, lo, hi, lr, batch, ctx, w, temperature, *, gains, cfg, obj
         theta = jnp.clip(optax.apply_updates(theta, upd), lo, hi)  # projection onto the bounds
         return (theta, state, best_l, best_t), (l, ~ok)
 
-    carry0 = (theta0, opt.init(theta0), jnp.asarray(jnp.inf, theta0.dtype), theta0)
-    (theta, _, best_l, best_t), (hist, bad) = jax.lax.scan(body, carry0, None, length=n_iters)
-    l_final = loss(theta)
+    return jax.lax.scan(body, carry, None, length=n_iters)
+
+
+def _opt_finish(carry, batch, ctx, w, temperature, gains, cfg, objective):
+    """The last iterate's loss, kept if it is the lowest: (theta, its training loss)."""
+    theta, _, best_l, best_t = carry
+    l_final = _loss_fn(batch, ctx, w, temperature, gains, cfg, objective)(theta)
     take = jnp.isfinite(l_final) & (l_final < best_l)
-    return jnp.where(take, theta, best_t), jnp.where(take, l_final, best_l), hist, bad
+    return jnp.where(take, theta, best_t), jnp.where(take, l_final, best_l)
+
+
+@functools.partial(jax.jit, static_argnames=("gains", "cfg", "objective", "n_iters"))
+def _optimise(theta0, lo, hi, lr, batch, ctx, w, temperature, *, gains, cfg, objective, n_iters):
+    """The whole optimisation in one compiled program (run_tuning runs the same steps in parts,
+    ``_opt_part``, to report progress between them)."""
+    carry, (hist, bad) = _opt_scan(_opt_init(theta0, lr), lo, hi, lr, batch, ctx, w, temperature, gains, cfg,
+                                   objective, n_iters)
+    return (*_opt_finish(carry, batch, ctx, w, temperature, gains, cfg, objective), hist, bad)
+
+
+@functools.partial(jax.jit, static_argnames=("gains", "cfg", "objective", "n_iters"))
+def _opt_part(carry, lo, hi, lr, batch, ctx, w, temperature, *, gains, cfg, objective, n_iters):
+    return _opt_scan(carry, lo, hi, lr, batch, ctx, w, temperature, gains, cfg, objective, n_iters)
+
+
+@functools.partial(jax.jit, static_argnames=("gains", "cfg", "objective"))
+def _opt_end(carry, batch, ctx, w, temperature, *, gains, cfg, objective):
+    return _opt_finish(carry, batch, ctx, w, temperature, gains, cfg, objective)
+
+
+def _run_optimise(theta0, lo, hi, lr, batch, ctx, w, temperature, *, gains, cfg, objective, n_iters, bar):
+    """``_optimise`` in parts of equal length (quavjax.mc.progress.part_length), bar fed one part at a
+    time (iterations)."""
+    L = part_length(n_iters)
+    carry = _opt_init(theta0, lr)
+    hists, bads = [], []
+    for j in range(n_iters // L):
+        carry, (h, b) = _opt_part(carry, lo, hi, lr, batch, ctx, w, temperature, gains=gains, cfg=cfg,
+                                  objective=objective, n_iters=L)
+        hists.append(h)
+        bads.append(b)
+        if bar.enabled:
+            jax.block_until_ready(carry)
+        (bar.warm if j == 0 else bar.update)(L)
+    theta, best_l = _opt_end(carry, batch, ctx, w, temperature, gains=gains, cfg=cfg, objective=objective)
+    return theta, best_l, jnp.concatenate(hists), jnp.concatenate(bads)
 
 
 @functools.partial(jax.jit, static_argnames=("gains", "cfg", "objective"))
@@ -166,11 +221,16 @@ def run_tuning(
     thrust_limit: float = 20.0,
     tilt_limit: float = 1.0,
     weights: Optional[dict] = None,
+    progress=None,
 ) -> TuningResult:
     """Tune `gains` (Params field names, default the position loop's kappa1, kappa2, gamma, beta;
     the full model's attitude gains can be added by name) over the uncertainty `box` (default:
     K in [0, 1]^3, m in [0.4, 0.6], p0 in [0, 0.6]^3, v0 in [0, 1]^3). Reports the tuned gains
-    against the base (paper's) gains on a held-out set drawn from test_seed (default seed + 1)."""
+    against the base (paper's) gains on a held-out set drawn from test_seed (default seed + 1).
+    progress: a line on stderr over the optimisation (iterations/s, ETA), then over the held-out
+    runs (samples/s); None (default) when stderr is a terminal, True forced, False off
+    (quavjax.mc.progress). The optimisation runs in parts of equal length between which the
+    line is updated; no result depends on it."""
     check_choice("objective", objective, OBJECTIVES)
     gains = tuple(gains)
     if not gains:
@@ -183,6 +243,7 @@ def run_tuning(
     for name, v, lo in (("n_train", n_train, 2), ("n_test", n_test, 2), ("n_iters", n_iters, 1)):
         if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    progress_enabled(progress)  # refuse a bad value before any work
     test_seed = seed + 1 if test_seed is None else test_seed
     for name, v in (("seed", seed), ("test_seed", test_seed)):
         if not (isinstance(v, (int, np.integer)) and v >= 0):
@@ -232,15 +293,20 @@ def run_tuning(
     theta0 = jnp.clip(theta_paper, lo, hi)  # start from the paper's gains (projected)
     T = jnp.asarray(temperature, dtype)
     kw = dict(gains=gains, cfg=cfg, objective=objective)
-    theta, best_l, hist, badsteps = _optimise(theta0, lo, hi, jnp.asarray(lr, dtype), train, ctx, w, T,
-                                              n_iters=n_iters, **kw)
+    with make_progress(progress, n_iters, label="tuning", unit="iterations") as bar:
+        theta, best_l, hist, badsteps = _run_optimise(theta0, lo, hi, jnp.asarray(lr, dtype), train, ctx, w, T,
+                                                      n_iters=n_iters, bar=bar, **kw)
     if bool(jnp.all(theta0 == theta_paper)):
         l_paper = hist[0]  # the first iterate is the paper's point: its training loss is known
     else:
         _, _, l_paper = _evaluate(theta_paper, train, ctx, w, T, **kw)
-    cp, mp, _ = _evaluate(theta_paper, test, ctx, w, T, **kw)
-    ct, mt, _ = _evaluate(theta, test, ctx, w, T, **kw)
-    cp, ct = np.asarray(cp, float), np.asarray(ct, float)
+    with make_progress(progress, 2 * n_test, label="tuning held-out", unit="samples") as bar:
+        cp, mp, _ = _evaluate(theta_paper, test, ctx, w, T, **kw)
+        cp = np.asarray(cp, float)
+        bar.warm(n_test)
+        ct, mt, _ = _evaluate(theta, test, ctx, w, T, **kw)
+        ct = np.asarray(ct, float)
+        bar.update(n_test)
     tuned = {g: float(np.exp(theta[i])) for i, g in enumerate(gains)}
     paper = {g: float(np.asarray(getattr(base, g))) for g in gains}
 

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..mc.progress import make_progress, part_length, progress_enabled
 from ..params import Params, paper_params
 from ..sim import check_choice, simulate
 from . import objective as ob
@@ -120,10 +121,15 @@ def _vg_batch(z, lo, hi, base, ctx, weights, metric, *, layout, cfg):
     return jax.vmap(f)(z)
 
 
-@functools.partial(jax.jit, static_argnames=("layout", "cfg", "n_iters"))
-def _ascent(z0, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric, *, layout, cfg, n_iters):
-    """Projected Adam ascent from every start; returns final z, per-iteration values, grad norms,
-    flags and the best point seen per start."""
+def _ascent_init(z0, lr):
+    """The ascent's carry before the first step: z, Adam's state, best value and point per start."""
+    n = z0.shape[0]
+    return (z0, optax.adam(lr).init(z0), jnp.full((n,), -jnp.inf, z0.dtype), z0)
+
+
+def _ascent_scan(carry, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric, layout, cfg, n_iters):
+    """n_iters projected Adam steps from every start: (carry, per-iteration (values, grad norms,
+    non-finite, zero, exploding flags))."""
     opt = optax.adam(lr)
     vg = jax.vmap(jax.value_and_grad(lambda zi: _value(zi, layout, lo, hi, base, ctx, weights, cfg, metric)))
 
@@ -147,19 +153,63 @@ def _ascent(z0, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric,
         z = jnp.clip(optax.apply_updates(z, upd), 0.0, 1.0)  # projection onto the box
         return (z, state, best_v, best_z), (v, gn, nonfinite, zero, explode)
 
-    n = z0.shape[0]
-    carry0 = (z0, opt.init(z0), jnp.full((n,), -jnp.inf, z0.dtype), z0)
-    (z, _, best_v, best_z), hist = jax.lax.scan(body, carry0, None, length=n_iters)
+    return jax.lax.scan(body, carry, None, length=n_iters)
+
+
+def _ascent_finish(carry, lo, hi, base, ctx, weights, metric, layout, cfg):
+    """The final iterates' values (one more forward run each), folded into the best per start."""
+    z, _, best_v, best_z = carry
     v_final = jax.vmap(lambda zi: _value(zi, layout, lo, hi, base, ctx, weights, cfg, metric))(z)
     better = jnp.isfinite(v_final) & ((v_final > best_v) | ~jnp.isfinite(best_v))
     best_v = jnp.where(better, v_final, best_v)
     best_z = jnp.where(better[:, None], z, best_z)
-    return z, v_final, best_v, best_z, hist
+    return z, v_final, best_v, best_z
 
 
-@functools.partial(jax.jit, static_argnames=("layout", "cfg", "n_pop", "n_elite", "n_gen"))
-def _cem(key, lo, hi, base, ctx, weights, smoothing, metric, *, layout, cfg, n_pop, n_elite, n_gen):
-    """Cross-entropy method on the unit cube: sample N(mu, sigma) clipped, refit to the elites."""
+@functools.partial(jax.jit, static_argnames=("layout", "cfg", "n_iters"))
+def _ascent(z0, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric, *, layout, cfg, n_iters):
+    """Projected Adam ascent from every start in one compiled program; returns final z,
+    per-iteration values, grad norms, flags and the best point seen per start. (The search runs
+    the same steps in parts, ``_ascent_part``, to report progress between them.)"""
+    carry, hist = _ascent_scan(_ascent_init(z0, lr), lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio,
+                               metric, layout, cfg, n_iters)
+    return (*_ascent_finish(carry, lo, hi, base, ctx, weights, metric, layout, cfg), hist)
+
+
+@functools.partial(jax.jit, static_argnames=("layout", "cfg", "n_iters"))
+def _ascent_part(carry, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric, *, layout, cfg, n_iters):
+    return _ascent_scan(carry, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric, layout, cfg, n_iters)
+
+
+@functools.partial(jax.jit, static_argnames=("layout", "cfg"))
+def _ascent_end(carry, lo, hi, base, ctx, weights, metric, *, layout, cfg):
+    return _ascent_finish(carry, lo, hi, base, ctx, weights, metric, layout, cfg)
+
+
+def _run_ascent(z0, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric, *, layout, cfg, n_iters, bar):
+    """``_ascent`` in parts of equal length, bar fed one part at a time (iterations)."""
+    L = part_length(n_iters)
+    carry = _ascent_init(z0, lr)
+    hists = []
+    for j in range(n_iters // L):
+        carry, h = _ascent_part(carry, lr, lo, hi, base, ctx, weights, zero_tol, explode_ratio, metric,
+                                layout=layout, cfg=cfg, n_iters=L)
+        hists.append(h)
+        if bar.enabled:
+            jax.block_until_ready(carry)
+        (bar.warm if j == 0 else bar.update)(L)
+    hist = tuple(np.concatenate([np.asarray(h[i]) for h in hists]) for i in range(len(hists[0])))
+    return (*_ascent_end(carry, lo, hi, base, ctx, weights, metric, layout=layout, cfg=cfg), hist)
+
+
+def _cem_init(lo):
+    """The method's carry before the first generation: mean, spread, best value and point."""
+    d, dt = lo.shape[0], lo.dtype
+    return (jnp.full((d,), 0.5, dt), jnp.full((d,), 0.3, dt), jnp.asarray(-jnp.inf, dt), jnp.full((d,), 0.5, dt))
+
+
+def _cem_scan(carry, keys, lo, hi, base, ctx, weights, smoothing, metric, layout, cfg, n_pop, n_elite):
+    """One generation per key: sample N(mu, sigma) clipped to the unit cube, refit to the elites."""
     d = lo.shape[0]
     f = jax.vmap(lambda zi: _value(zi, layout, lo, hi, base, ctx, weights, cfg, metric))
 
@@ -178,14 +228,45 @@ def _cem(key, lo, hi, base, ctx, weights, smoothing, metric, *, layout, cfg, n_p
         best_z = jnp.where(better, z[i], best_z)
         return (mu, sd, best_v, best_z), (v, best_v)
 
-    dt = lo.dtype
-    carry0 = (jnp.full((d,), 0.5, dt), jnp.full((d,), 0.3, dt), jnp.asarray(-jnp.inf, dt), jnp.full((d,), 0.5, dt))
-    (_, _, best_v, best_z), (vals, best_hist) = jax.lax.scan(body, carry0, jax.random.split(key, n_gen))
+    return jax.lax.scan(body, carry, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("layout", "cfg", "n_pop", "n_elite", "n_gen"))
+def _cem(key, lo, hi, base, ctx, weights, smoothing, metric, *, layout, cfg, n_pop, n_elite, n_gen):
+    """Cross-entropy method on the unit cube in one compiled program (the search runs the same
+    generations in parts, ``_cem_part``, to report progress between them)."""
+    (_, _, best_v, best_z), (vals, best_hist) = _cem_scan(
+        _cem_init(lo), jax.random.split(key, n_gen), lo, hi, base, ctx, weights, smoothing, metric, layout, cfg,
+        n_pop, n_elite)
     return best_v, best_z, vals, best_hist
 
 
-def _mc(key, n_runs, chunk, lo, hi, base, ctx, weights, metric, *, layout, cfg):
-    """Uniform Monte Carlo in the box: values in sample order (n_runs,) and the samples' z."""
+@functools.partial(jax.jit, static_argnames=("layout", "cfg", "n_pop", "n_elite"))
+def _cem_part(carry, keys, lo, hi, base, ctx, weights, smoothing, metric, *, layout, cfg, n_pop, n_elite):
+    return _cem_scan(carry, keys, lo, hi, base, ctx, weights, smoothing, metric, layout, cfg, n_pop, n_elite)
+
+
+def _run_cem(key, lo, hi, base, ctx, weights, smoothing, metric, *, layout, cfg, n_pop, n_elite, n_gen, bar):
+    """``_cem`` in parts of equal length, bar fed one part at a time (generations)."""
+    L = part_length(n_gen)
+    keys = jax.random.split(key, n_gen)
+    carry = _cem_init(lo)
+    vals, hist = [], []
+    for j in range(n_gen // L):
+        carry, (v, h) = _cem_part(carry, keys[j * L:(j + 1) * L], lo, hi, base, ctx, weights, smoothing, metric,
+                                  layout=layout, cfg=cfg, n_pop=n_pop, n_elite=n_elite)
+        vals.append(v)
+        hist.append(h)
+        if bar.enabled:
+            jax.block_until_ready(carry)
+        (bar.warm if j == 0 else bar.update)(L)
+    _, _, best_v, best_z = carry
+    return best_v, best_z, np.concatenate([np.asarray(v) for v in vals]), np.concatenate([np.asarray(h) for h in hist])
+
+
+def _mc(key, n_runs, chunk, lo, hi, base, ctx, weights, metric, *, layout, cfg, bar=None):
+    """Uniform Monte Carlo in the box: values in sample order (n_runs,) and the samples' z
+    (bar, if given, fed one chunk at a time: samples)."""
     d = lo.shape[0]
     z_all = jax.random.uniform(key, (n_runs, d), lo.dtype)
     vals = []
@@ -196,6 +277,8 @@ def _mc(key, n_runs, chunk, lo, hi, base, ctx, weights, metric, *, layout, cfg):
             zc = jnp.concatenate([zc, jnp.full((pad, d), 0.5, zc.dtype)])
         v = _forward_batch(zc, lo, hi, base, ctx, weights, metric, layout=layout, cfg=cfg)
         vals.append(np.asarray(v)[: chunk - pad])
+        if bar is not None:
+            (bar.warm if s == 0 else bar.update)(chunk - pad)
     return np.concatenate(vals), np.asarray(z_all)
 
 
@@ -256,10 +339,15 @@ def run_worst_case(
     cem_smoothing: float = 0.7,
     mc_chunk: int = 1024,
     measure_cost: bool = True,
+    progress=None,
 ) -> WorstCaseResult:
     """Search the box for the parameters that maximise `metric`; compare with Monte Carlo at the
     same budget. box: {field: (low, high)} (vector fields per axis or all axes; see
-    objective.make_box); default: K in [0, 1]^3 and m in [0.4, 0.6]."""
+    objective.make_box); default: K in [0, 1]^3 and m in [0.4, 0.6].
+    progress: a line on stderr per searcher (gradient: iterations/s, cem: generations/s, mc:
+    samples/s, each with its ETA); None (default) when stderr is a terminal, True forced, False
+    off (quavjax.mc.progress). The optimisation loops run in parts of equal length between
+    which the line is updated; no result depends on it."""
     check_choice("metric", metric, WORST_CASE_METRICS)
     check_choice("method", method, METHODS)
     n_starts = _check_pos_int("n_starts", n_starts, 2)
@@ -277,6 +365,7 @@ def run_worst_case(
     if not (0.0 < cem_smoothing <= 1.0):
         raise ValueError(f"cem_smoothing must be in (0, 1], got {cem_smoothing!r}")
     mc_chunk = _check_pos_int("mc_chunk", mc_chunk)
+    progress_enabled(progress)  # refuse a bad value before any work
     bx = ob.make_box(box if box is not None else {"K": (0.0, 1.0), "m": (0.4, 0.6)})
     cfg = ob.SimConfig(t_final=t_final, dt=dt, model=model, law=law)
     base = (params if params is not None else paper_params()).as_arrays()
@@ -309,9 +398,10 @@ def run_worst_case(
 
     # --- gradient ascent
     z0 = jax.random.uniform(k_start, (n_starts, d), dtype)
-    z, v_final, best_v, best_z, (vh, gnh, nf, zr, ex) = _ascent(
-        z0, jnp.asarray(lr, dtype), lo, hi, base, ctx, w, jnp.asarray(zero_tol, dtype),
-        jnp.asarray(explode_ratio, dtype), mi, n_iters=n_iters, **kw)
+    with make_progress(progress, n_iters, label="worst_case gradient", unit="iterations") as bar:
+        z, v_final, best_v, best_z, (vh, gnh, nf, zr, ex) = _run_ascent(
+            z0, jnp.asarray(lr, dtype), lo, hi, base, ctx, w, jnp.asarray(zero_tol, dtype),
+            jnp.asarray(explode_ratio, dtype), mi, n_iters=n_iters, bar=bar, **kw)
     vh, gnh, nf, zr, ex = map(np.asarray, (vh, gnh, nf, zr, ex))
     v_final, best_v, best_z = np.asarray(v_final), np.asarray(best_v), np.asarray(best_z)
     order = np.concatenate([vh.reshape(-1), v_final])
@@ -354,8 +444,9 @@ def run_worst_case(
         n_pop = _check_pos_int("cem_pop", cem_pop, 4) if cem_pop is not None else max(8, int(round(runs_per_iter)))
         n_gen = max(1, budget // n_pop)
         n_elite = max(2, int(round(cem_elite_frac * n_pop)))
-        cb_v, cb_z, cvals, chist = _cem(k_cem, lo, hi, base, ctx, w, jnp.asarray(cem_smoothing, dtype), mi,
-                                        n_pop=n_pop, n_elite=n_elite, n_gen=n_gen, **kw)
+        with make_progress(progress, n_gen, label="worst_case cem", unit="generations") as bar:
+            cb_v, cb_z, cvals, chist = _run_cem(k_cem, lo, hi, base, ctx, w, jnp.asarray(cem_smoothing, dtype), mi,
+                                                n_pop=n_pop, n_elite=n_elite, n_gen=n_gen, bar=bar, **kw)
         cvals = np.asarray(cvals)
         c_best = _best_curve(np.where(np.isfinite(cvals), cvals, -np.inf).max(axis=1))
         cb_v = float(cb_v)
@@ -367,7 +458,8 @@ def run_worst_case(
 
     # --- pure Monte Carlo at the same budget
     chunk = min(mc_chunk, budget)
-    mvals, mz = _mc(k_mc, budget, chunk, lo, hi, base, ctx, w, mi, **kw)
+    with make_progress(progress, budget, label="worst_case mc", unit="samples") as bar:
+        mvals, mz = _mc(k_mc, budget, chunk, lo, hi, base, ctx, w, mi, bar=bar, **kw)
     m_best = _best_curve(mvals)
     fin = np.where(np.isfinite(mvals), mvals, -np.inf)
     j = int(np.argmax(fin))
