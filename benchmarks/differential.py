@@ -64,6 +64,7 @@ FAIL_STEP_FRAC = 0.02
 # the rounding envelope: continuous inputs times (1 +- PERTURB_ULPS eps), PERTURB_SEEDS sign patterns
 PERTURB_ULPS = 4
 PERTURB_SEEDS = (1, 2)
+ESCALATE_TO = 6  # a configuration still unexplained after PERTURB_SEEDS gets sign patterns up to this
 NOT_PERTURBED = ("dist_seed", "noise_period", "delay")  # a seed, and times that pick sensor/delay steps
 REFERENCE = {"full": {"kind": "hover", "point": [0.0, 0.0, 1.0]}}  # the others: the paper's helix
 
@@ -246,6 +247,43 @@ def sample_differs(ta, tb, dtype, params, integrator, n_steps):
     return (ta["status"] != tb["status"]) | (shift > FAIL_STEP_FRAC * n_steps) | any_metric, per_metric
 
 
+def within_envelope(runs, tb, dtype, params, integrator, n_steps):
+    """Per sample: True where table b's answer lies inside the envelope that the runs (the first
+    setting's table and its perturbed re-runs) span: b's status is one of theirs, b's fail step
+    within [min, max] of their fail steps +- FAIL_STEP_FRAC of the horizon, and each metric of b
+    (where b is ok) within [min, max] of the ok runs' values widened by the tolerance. A sample
+    whose answers move under a rounding-level perturbation moves within a range; another setting
+    that lands in that range is explained by rounding, one that lands outside it is not."""
+    import numpy as np
+
+    rtol, atol = ((RTOL_DOPRI5, ATOL_DOPRI5) if integrator == "dopri5" else (RTOL, ATOL))
+    rtol, atol = rtol[dtype], atol[dtype]
+    st = np.stack([r["status"] for r in runs])
+    inside = (st == tb["status"]).any(axis=0)
+    fs = np.stack([r["fail_step"].astype(np.int64) for r in runs])
+    failed = fs >= 0
+    lo = np.where(failed, fs, np.iinfo(np.int64).max).min(axis=0)
+    hi = np.where(failed, fs, -1).max(axis=0)
+    slack = FAIL_STEP_FRAC * n_steps
+    b_fs = tb["fail_step"].astype(np.int64)
+    inside &= (b_fs < 0) | ((b_fs >= lo - slack) & (b_fs <= hi + slack))
+    ok_runs = st == 0
+    b_ok = tb["status"] == 0
+    for k in tb:
+        if k in METRIC_SKIP or k in params or tb[k].dtype.kind not in "fi" or k not in runs[0]:
+            continue
+        v = np.stack([np.asarray(r[k], np.float64) for r in runs])
+        good = ok_runs & np.isfinite(v)
+        vlo = np.where(good, v, np.inf).min(axis=0)
+        vhi = np.where(good, v, -np.inf).max(axis=0)
+        b = np.asarray(tb[k], np.float64)
+        with np.errstate(invalid="ignore"):
+            in_k = ((b >= vlo - (rtol * np.abs(vlo) + atol)) & (b <= vhi + (rtol * np.abs(vhi) + atol))) | \
+                _close(runs[0][k], b, rtol, atol)  # within tolerance of the first setting itself
+        inside &= ~b_ok | in_k
+    return inside
+
+
 def compare_tables(ta, tb, dtype, params, integrator, n_steps, sensitive=None):
     """Differences of table b against table a: statuses, fail steps, metrics on jointly-ok rows.
     With ``sensitive`` (a per-sample mask of rounding-sensitive samples), "unexplained" counts
@@ -367,14 +405,22 @@ def _finish(name, d, log, p):
 
 
 def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work=None,
-            perturb_seeds=PERTURB_SEEDS):
+            perturb_seeds=PERTURB_SEEDS, reuse=False, escalate_to=ESCALATE_TO):
     """Run and compare (the envelope with the sign patterns perturb_seeds, each its own
-    process); returns a JSON-able report with one row per configuration."""
+    process); returns a JSON-able report with one row per configuration. reuse: score the
+    tables a finished run left in work (its envelope re-run only where it is missing)."""
     import numpy as np
 
     settings = dict(SETTINGS if settings is None else settings)
-    work = work or tempfile.mkdtemp(prefix="quavjax-diff-")
-    runs = run_settings(configs, settings, n, t_final, dt, n_traced, work)
+    if reuse:  # rescore a finished run's saved tables (work holds <setting>/ and envelope/)
+        runs = {}
+        for name in settings:
+            d = os.path.join(work, name.replace(" ", "_"))
+            with open(os.path.join(d, "info.json")) as fh:
+                runs[name] = (d, json.load(fh))
+    else:
+        work = work or tempfile.mkdtemp(prefix="quavjax-diff-")
+        runs = run_settings(configs, settings, n, t_final, dt, n_traced, work)
     names = list(settings)
     n_steps = round(t_final / dt)
     rows = []
@@ -405,29 +451,68 @@ def harness(configs, settings=None, n=64, t_final=2.0, dt=0.01, n_traced=4, work
         for a, b in itertools.combinations(names, 2):
             row["pairs"][f"{a} vs {b}"] = compare_tables(row["_tables"][a], row["_tables"][b], *pair_args(c))
     # the rounding envelope of the configurations where settings disagree (under the first setting)
-    need = [c for c, row in zip(configs, rows) if any(p["unexplained"] for p in row["pairs"].values())]
-    if need:
-        first = names[0]
-        env_runs = {seed: run_settings(need, {f"{first}-p{seed}": settings[first]}, n, t_final, dt, n_traced,
-                                       os.path.join(work, "envelope"), perturb=(seed,), wait=False)
-                    for seed in perturb_seeds}  # one process per sign pattern, side by side
-        env_dirs = {seed: wait() for seed, wait in env_runs.items()}
-        for c in need:
+    # the rounding envelope of the configurations where settings disagree (under the first
+    # setting): perturb_seeds sign patterns; a configuration still unexplained then gets more
+    # patterns, up to escalate_to (a better estimate of its rounding range where it matters)
+    first = names[0]
+    env_root = os.path.join(work, "envelope")
+    env_tables = {}  # config name -> [first setting's table, perturbed tables...]
+
+    def unexplained(c):
+        return any(p["unexplained"] for p in rows[configs.index(c)]["pairs"].values())
+
+    def run_envelope(cs, seeds):
+        def have(seed):
+            return reuse and all(os.path.exists(os.path.join(env_root, f"{first}-p{seed}", f"{name_of(c)}.p{seed}.table.npz"))
+                                 for c in cs)
+
+        waits = {seed: (lambda seed=seed: os.path.join(env_root, f"{first}-p{seed}")) if have(seed) else
+                 run_settings(cs, {f"{first}-p{seed}": settings[first]}, n, t_final, dt, n_traced,
+                              env_root, perturb=(seed,), wait=False)
+                 for seed in seeds}  # one process per sign pattern, side by side
+        dirs = {seed: wait() for seed, wait in waits.items()}
+        for c in cs:
+            nm = name_of(c)
             row = rows[configs.index(c)]
-            base = row["_tables"][first]
-            sensitive = np.zeros(len(base["status"]), bool)
-            for seed in perturb_seeds:
-                with np.load(os.path.join(env_dirs[seed], f"{name_of(c)}.p{seed}.table.npz")) as z:
-                    sensitive |= sample_differs(base, {k: z[k] for k in z.files}, *pair_args(c))[0]
-            row["rounding_sensitive"] = np.nonzero(sensitive)[0].tolist()
-            for a, b in itertools.combinations(names, 2):
-                row["pairs"][f"{a} vs {b}"] = compare_tables(row["_tables"][a], row["_tables"][b], *pair_args(c),
-                                                             sensitive=sensitive)
+            env_tables.setdefault(nm, [row["_tables"][first]])
+            for seed in seeds:
+                with np.load(os.path.join(dirs[seed], f"{nm}.p{seed}.table.npz")) as z:
+                    env_tables[nm].append({k: z[k] for k in z.files})
+            score_envelope(c, row)
+            row["perturb_seeds"] = sorted(set(row.get("perturb_seeds", [])) | set(seeds))
+
+    def score_envelope(c, row):
+        tabs = env_tables[name_of(c)]
+        base = tabs[0]
+        sensitive = np.zeros(len(base["status"]), bool)
+        for t in tabs[1:]:
+            sensitive |= sample_differs(base, t, *pair_args(c))[0]
+        row["rounding_sensitive"] = np.nonzero(sensitive)[0].tolist()
+        for a, b in itertools.combinations(names, 2):
+            # explained: a rounding-sensitive sample, or one whose answer under b lies inside the
+            # range the envelope spans (a pair not led by the first setting: sensitivity only)
+            inside = (within_envelope(tabs, row["_tables"][b], *pair_args(c)) if a == first
+                      else np.zeros_like(sensitive))
+            p = compare_tables(row["_tables"][a], row["_tables"][b], *pair_args(c), sensitive=sensitive | inside)
+            p["differ_explained"] = p.pop("differ_sensitive")
+            p["rounding_sensitive"] = int(sensitive.sum())
+            differs = sample_differs(row["_tables"][a], row["_tables"][b], *pair_args(c))[0]
+            p["within_envelope"] = int((differs & inside & ~sensitive).sum())  # explained by the range only
+            row["pairs"][f"{a} vs {b}"] = p
+
+    need = [c for c in configs if unexplained(c)]
+    if need:
+        run_envelope(need, tuple(perturb_seeds))
+        more = tuple(range(max(perturb_seeds) + 1, escalate_to + 1))
+        still = [c for c in need if unexplained(c)]
+        if still and more:
+            run_envelope(still, more)
     for row in rows:
         del row["_tables"]
         row["ok"] = row_ok(row)
     return {"n": n, "t_final": t_final, "dt": dt, "settings": settings, "perturb_ulps": PERTURB_ULPS,
-            "perturb_seeds": list(perturb_seeds), "rows": rows, "all_ok": all(r["ok"] for r in rows)}
+            "perturb_seeds": list(perturb_seeds), "escalate_to": escalate_to, "rows": rows,
+            "all_ok": all(r["ok"] for r in rows)}
 
 
 def row_ok(row):
@@ -450,8 +535,9 @@ def print_report(rep):
         def fmt(p):
             m = "; ".join(f"{k} {v['n']} (rel {v['max_rel']:.1e})" for k, v in p["metrics_differ"].items())
             same = " (bitwise)" if p.get("bitwise") else ""
-            env = (f"; rounding-sensitive {p['rounding_sensitive']}, of them differ {p['differ_sensitive']}"
-                   if "rounding_sensitive" in p else "")
+            env = (f"; rounding-sensitive {p['rounding_sensitive']}, differ inside the envelope's range only "
+                   f"{p.get('within_envelope', 0)}, differ but explained "
+                   f"{p.get('differ_explained', p.get('differ_sensitive'))}" if "rounding_sensitive" in p else "")
             return (f"{p['status_differs']}, {p['fail_step_differs']} (max shift {p['fail_step_max_shift']}), "
                     f"{m or 0}{same}{env}; unexplained {p['unexplained']}")
 
@@ -464,9 +550,11 @@ def print_report(rep):
         print(f"| {r['config']} | {'/'.join(map(str, st))} | {pairs} | {rep_d} | {tv} |")
     n_env = sum("rounding_sensitive" in r for r in rep["rows"])
     n_sens = sum(len(r.get("rounding_sensitive", ())) for r in rep["rows"])
+    n_more = sum(len(r.get("perturb_seeds", ())) > len(rep["perturb_seeds"]) for r in rep["rows"])
     print(f"\n{sum(r['ok'] for r in rep['rows'])}/{len(rep['rows'])} configurations pass; {n_env} needed the "
           f"rounding envelope ({n_sens} rounding-sensitive samples of {rep['n'] * n_env}, inputs perturbed by "
-          f"{rep['perturb_ulps']} ulps, {len(rep['perturb_seeds'])} sign patterns)")
+          f"{rep['perturb_ulps']} ulps, {len(rep['perturb_seeds'])} sign patterns"
+          + (f"; {n_more} of them with up to {rep['escalate_to']}" if n_more else "") + ")")
     print(f"all configurations agree: {rep['all_ok']}")
 
 
@@ -481,8 +569,12 @@ def main(argv=None):
                     "(comma-separated: any of these)")
     ap.add_argument("--perturb-seeds", type=int, default=None,
                     help=f"sign patterns of the rounding envelope (default {len(PERTURB_SEEDS)})")
+    ap.add_argument("--escalate-to", type=int, default=ESCALATE_TO,
+                    help=f"sign patterns for a configuration still unexplained (default {ESCALATE_TO})")
     ap.add_argument("--setting", action="append", default=[], help="NAME=XLA_FLAGS: an extra setting to compare")
     ap.add_argument("--json", default=None, help="write the report here")
+    ap.add_argument("--rescore", default=None, metavar="WORK",
+                    help="score the tables a finished run left in WORK (its quavjax-diff-* folder) again")
     ns = ap.parse_args(argv)
     if ns.worker:
         a = json.loads(ns.worker)
@@ -498,7 +590,20 @@ def main(argv=None):
         k, _, v = s.partition("=")
         settings[k] = {"QUAVJAX_XLA": "0", "XLA_FLAGS": v}
     t0 = time.perf_counter()
-    rep = harness(configs, settings, n=n, t_final=ns.t_final, dt=ns.dt, perturb_seeds=seeds)
+    if ns.rescore:
+        import numpy as np
+
+        first = os.path.join(ns.rescore, "none")
+        configs = [c for c in configs if os.path.exists(os.path.join(first, name_of(c) + ".table.npz"))]
+        with np.load(os.path.join(first, name_of(configs[0]) + ".table.npz")) as z:
+            n = len(z["status"])
+        settings = {k: settings.get(k, {}) for k in ["none", "quavjax"] + sorted(
+            d for d in os.listdir(ns.rescore) if d not in ("none", "quavjax", "envelope"))}
+        env = os.path.join(ns.rescore, "envelope")
+        found = sorted(int(d.rsplit("-p", 1)[1]) for d in os.listdir(env)) if os.path.isdir(env) else []
+        seeds = tuple(found) if not ns.perturb_seeds else seeds
+    rep = harness(configs, settings, n=n, t_final=ns.t_final, dt=ns.dt, perturb_seeds=seeds,
+                  work=ns.rescore, reuse=bool(ns.rescore), escalate_to=ns.escalate_to)
     rep["wall_s"] = time.perf_counter() - t0
     print_report(rep)
     if ns.json:

@@ -235,6 +235,33 @@ def test_differential_envelope_excuses_only_rounding_sensitive_samples():
     assert d.compare_tables(base, other, "float32", set(), "dopri5", 200)["metrics_differ"] == {}
 
 
+def test_differential_envelope_range_explains_only_what_lies_inside_it():
+    """The range rule: perturbed re-runs each within tolerance of the first setting (no sample
+    is 'sensitive') still span a range; another setting inside that range is explained, one
+    outside it is not (fail step, metric and status each)."""
+    d = _load_differential()
+    n = 5
+    base = {"status": np.array([1, 1, 0, 0, 0], np.int8), "fail_step": np.array([46, 46, -1, -1, -1], np.int32),
+            "max_thrust": np.array([1.0, 1.0, 1100.0, 1100.0, 5.0], np.float32)}
+    p1 = {k: v.copy() for k, v in base.items()}
+    p2 = {k: v.copy() for k, v in base.items()}
+    p1["fail_step"][:2], p2["fail_step"][:2] = 43, 49      # shifts of 3 (< 2 % of 200 steps): not sensitive
+    p1["max_thrust"][2:4], p2["max_thrust"][2:4] = 1095.0, 1108.0  # 0.5 - 0.7 %: within the dopri5 1 %
+    args = ("float32", set(), "dopri5", 200)
+    assert not (d.sample_differs(base, p1, *args)[0] | d.sample_differs(base, p2, *args)[0]).any()
+    other = {k: v.copy() for k, v in base.items()}
+    other["fail_step"][0] = 41            # 46 - 5: beyond 4 steps of the base, inside [43 - 4, 49 + 4]
+    other["fail_step"][1] = 60            # outside the range
+    other["max_thrust"][2] = 1114.0       # 1.3 % from the base, inside [1095, 1108] widened by 1 %
+    other["max_thrust"][3] = 1125.0       # outside
+    other["status"][4] = 1                # a status none of the runs gave
+    other["fail_step"][4] = 100
+    inside = d.within_envelope([base, p1, p2], other, *args)
+    assert inside.tolist() == [True, False, True, False, False]
+    c = d.compare_tables(base, other, *args, sensitive=inside)
+    assert (c["samples_differ"], c["unexplained"]) == (5, 3)
+
+
 def test_differential_perturbation_is_rounding_level():
     d = _load_differential()
     b = d.batch_for({"model": "intermediary", "disturbance": "noise"}, 32)
