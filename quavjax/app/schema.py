@@ -109,8 +109,8 @@ class McCfg:
     workers: int = 0  # > 0: one campaign computed by this many submitit workers into one chunk store
     #                   (mc.out_dir, default <run dir>/campaign), then gathered (quavjax.mc.campaign)
     launcher: str = "local"  # the workers' submitit executor: local (processes here) or slurm
-    executor: Dict[str, Any] = field(default_factory=dict)  # its update_parameters, e.g.
-    #                   {slurm_partition: gpu, timeout_min: 120, gpus_per_node: 1, cpus_per_task: 8}
+    executor: Dict[str, Any] = field(default_factory=dict)  # its update_parameters, one per key:
+    #                   +mc.executor.slurm_partition=gpu +mc.executor.timeout_min=120 +mc.executor.gpus_per_node=1
 
 
 @dataclasses.dataclass
