@@ -144,7 +144,8 @@ def test_missing_figure_and_bad_table_refused(tmp_path):
 def test_markdown_subset():
     h = document.markdown_to_html("# T\n\npara *it* **b** [l](http://x)\n\n1. one\n2. two\n\n```\n<a>\n```")
     assert "<h3>T</h3>" in h and "<em>it</em>" in h and "<strong>b</strong>" in h
-    assert "<ol><li>one</li><li>two</li></ol>" in h and "&lt;a&gt;" in h and 'href="http://x"' in h
+    assert re.search(r"<ol>\s*<li>one</li>\s*<li>two</li>\s*</ol>", h)  # markdown-it puts newlines between
+    assert "&lt;a&gt;" in h and 'href="http://x"' in h
 
 
 def _chromium():

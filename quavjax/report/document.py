@@ -1,7 +1,11 @@
 """The report writers: a list of Sections -> report.html, report.md, summary.json.
 
 - ``report.html`` is self-contained: CSS inline, every figure embedded as a base64 PNG
-  data URI, so the single file opens offline in any browser and can be mailed.
+  data URI, so the single file opens offline in any browser and can be mailed. Section text
+  is CommonMark with pipe tables, converted by markdown-it-py with raw HTML off (``<`` is
+  always shown, never parsed) and our URL policy: links to http(s), mailto, relative paths
+  and #anchors, images from PNG data URIs and relative paths; any other link or image
+  (javascript:, vbscript:, file:, data: links, external images) is shown as text.
 - ``report.md`` holds the same text and tables and links the PNG files beside it.
 - ``summary.json`` is machine-readable: run metadata, every section's ``data`` under
   ``sections.<key>``, the verdict list, and any extra top-level entries the caller gives
@@ -244,98 +248,124 @@ figcaption{font-size:13.5px;color:#333;margin-top:4px}
 """
 
 
+# Section text is CommonMark (markdown-it-py) with GFM pipe tables, raw HTML off: every "<" of
+# the text is shown, never parsed. Links and images pass our own URL policy (_link_ok /
+# _image_ok); one that fails is shown as its Markdown source text, not as a link or image.
+
+# a scheme is letters, digits, "+", "-", "." before the first ":" (RFC 3986). markdown-it has
+# decoded entities and percent-encoded whitespace and control characters before the policy
+# sees a URL ("java&#9;script:" arrives as "java%09script:"); a relative path has no ":" in its
+# first segment (RFC 3986 4.2), so that one is no relative path either and is refused.
+_SCHEME = re.compile(r"^([a-zA-Z][a-zA-Z0-9+.\-]*):")
+LINK_SCHEMES = ("http", "https", "mailto")
+IMAGE_DATA_PREFIX = "data:image/png;base64,"
+FOLD_CODE_LINES = 25  # a longer code block (the full config) folds away under <details>
+
+
+def _relative(url: str) -> bool:
+    """A path on this page's origin ("#anchor", "?q", "figure.png", "../x"): no ":" before the
+    first "/", "?" or "#" (so no scheme), and not "//host..." (which takes the page's scheme:
+    file:// for a report opened from disk)."""
+    return ":" not in re.split(r"[/?#]", url, maxsplit=1)[0] and not url.startswith("//")
+
+
+def _link_ok(url: str) -> bool:
+    """The link policy: http(s) and mailto URLs, relative paths and #anchors; nothing else
+    (no javascript:, vbscript:, file:, data:, ...)."""
+    m = _SCHEME.match(url)
+    return m.group(1).lower() in LINK_SCHEMES if m else _relative(url)
+
+
+def _image_ok(url: str) -> bool:
+    """The image policy: an embedded PNG (data:image/png;base64,...) or a relative path, so
+    the page never fetches anything from elsewhere."""
+    if _SCHEME.match(url):
+        return url[: len(IMAGE_DATA_PREFIX)].lower() == IMAGE_DATA_PREFIX
+    return _relative(url)
+
+
+def _validate_link(url: str) -> bool:
+    # markdown-it asks this of every link, image and reference definition without saying which
+    # it is: let through what either policy allows; _enforce_policy then checks each by its own
+    return _link_ok(url) or _image_ok(url)
+
+
+def _text_token(content: str):
+    from markdown_it.token import Token
+
+    return Token("text", "", 0, content=content)
+
+
+def _enforce_policy(state) -> None:
+    """Core rule: a link whose href is no link URL (a data:image/png link, a reference defined
+    for an image and used by a link) and an image whose src is no image URL (an external
+    image) become their Markdown text; headings move down two levels (the page has h1, each
+    section h2, so the text's "#" is h3)."""
+    md = state.md
+    for tok in state.tokens:
+        if tok.type in ("heading_open", "heading_close"):
+            tok.tag = f"h{min(int(tok.tag[1]) + 2, 6)}"
+        if tok.type != "inline" or not tok.children:
+            continue
+        out, closing = [], None
+        for child in tok.children:
+            if child.type == "link_open" and not _link_ok(child.attrGet("href") or ""):
+                closing = md.normalizeLinkText(child.attrGet("href") or "")
+                out.append(_text_token("<" if child.markup == "autolink" else "["))
+                continue
+            if child.type == "link_close" and closing is not None:
+                out.append(_text_token(">" if child.markup == "autolink" else f"]({closing})"))
+                closing = None
+                continue
+            if child.type == "image" and not _image_ok(child.attrGet("src") or ""):
+                out.append(_text_token(f"![{child.content}]({md.normalizeLinkText(child.attrGet('src') or '')})"))
+                continue
+            out.append(child)
+        tok.children = out
+
+
+def _fold_long(default):
+    def render(self, tokens, idx, options, env):
+        html_ = default(tokens, idx, options, env)
+        n = len(tokens[idx].content.splitlines())
+        if n > FOLD_CODE_LINES:
+            html_ = f"<details><summary>show {n} lines</summary>{html_}</details>\n"
+        return html_
+
+    return render
+
+
+_MD = None
+
+
+def _md():
+    """The converter, built once: CommonMark, raw HTML off, pipe tables on, our URL policy."""
+    global _MD
+    if _MD is None:
+        from markdown_it import MarkdownIt
+
+        md = MarkdownIt("commonmark", {"html": False}).enable("table")
+        md.validateLink = _validate_link
+        md.core.ruler.push("quavjax_policy", _enforce_policy)
+        for name in ("fence", "code_block"):
+            md.add_render_rule(name, _fold_long(md.renderer.rules[name]))
+        _MD = md
+    return _MD
+
+
 def markdown_to_html(text: str) -> str:
-    """A small Markdown subset to HTML: paragraphs, #-headings, - and 1. lists, ``` code
-    blocks, pipe tables, **bold**, *italic*, `code`, [links](url). Everything is escaped."""
-    lines = text.strip("\n").splitlines()
-    out: list[str] = []
-    i = 0
-    para: list[str] = []
-
-    def flush():
-        if para:
-            out.append("<p>" + _inline(" ".join(para)) + "</p>")
-            para.clear()
-
-    while i < len(lines):
-        line = lines[i]
-        s = line.strip()
-        if s.startswith("```"):
-            flush()
-            i += 1
-            block = []
-            while i < len(lines) and not lines[i].strip().startswith("```"):
-                block.append(lines[i])
-                i += 1
-            pre = "<pre><code>" + html.escape("\n".join(block)) + "</code></pre>"
-            if len(block) > 25:  # long listings (the full config) fold away
-                pre = f"<details><summary>show {len(block)} lines</summary>{pre}</details>"
-            out.append(pre)
-            i += 1
-            continue
-        if not s:
-            flush()
-            i += 1
-            continue
-        m = re.match(r"^(#{1,4})\s+(.*)$", s)
-        if m:
-            flush()
-            level = min(len(m.group(1)) + 2, 6)  # section titles are h2
-            out.append(f"<h{level}>{_inline(m.group(2))}</h{level}>")
-            i += 1
-            continue
-        if s.startswith("|") and i + 1 < len(lines) and re.match(r"^\s*\|?\s*:?-{2,}", lines[i + 1]):
-            flush()
-            rows = []
-            while i < len(lines) and lines[i].strip().startswith("|"):
-                rows.append([c.strip() for c in lines[i].strip().strip("|").split("|")])
-                i += 1
-            head, body = rows[0], rows[2:]
-            h = "<table><thead><tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head) + "</tr></thead><tbody>"
-            for r in body:
-                h += "<tr>" + "".join(f"<td>{_inline(c)}</td>" for c in r) + "</tr>"
-            out.append(h + "</tbody></table>")
-            continue
-        if re.match(r"^([-*])\s+", s) or re.match(r"^\d+[.)]\s+", s):
-            flush()
-            ordered = bool(re.match(r"^\d+[.)]\s+", s))
-            tag = "ol" if ordered else "ul"
-            items = []
-            while i < len(lines):
-                t = lines[i].strip()
-                m2 = re.match(r"^(?:[-*]|\d+[.)])\s+(.*)$", t)
-                if m2:
-                    items.append(m2.group(1))
-                elif t and items and lines[i].startswith((" ", "\t")):
-                    items[-1] += " " + t  # continuation line
-                else:
-                    break
-                i += 1
-            out.append(f"<{tag}>" + "".join(f"<li>{_inline(it)}</li>" for it in items) + f"</{tag}>")
-            continue
-        para.append(s)
-        i += 1
-    flush()
-    return "\n".join(out)
+    """Section text (CommonMark with GFM pipe tables) to HTML, by markdown-it-py with raw HTML
+    off (every "<", ">" and "&" of the text is escaped). Headings start at h3 (``#``); a code
+    block of more than FOLD_CODE_LINES lines folds under <details>. Links: http(s), mailto,
+    relative paths and #anchors; images: embedded PNG data URIs and relative paths; any other
+    link or image (javascript:, vbscript:, file:, data: links, external images) is shown as
+    its Markdown text."""
+    return _md().render(text.strip("\n")).rstrip("\n")
 
 
 def _inline(s: str) -> str:
-    parts = re.split(r"(`[^`]+`)", s)
-    res = []
-    for p in parts:
-        if len(p) >= 2 and p.startswith("`") and p.endswith("`"):
-            res.append("<code>" + html.escape(p[1:-1]) + "</code>")
-            continue
-        e = html.escape(p, quote=False)
-        e = re.sub(r"\*\*(.+?)\*\*", r"<strong>\1</strong>", e)
-        e = re.sub(r"(?<![\w*])\*(?!\s)(.+?)(?<!\s)\*(?![\w*])", r"<em>\1</em>", e)
-        e = re.sub(
-            r"\[([^\]]+)\]\(([^)\s]+)\)",
-            lambda m: f'<a href="{html.escape(m.group(2), quote=True)}">{m.group(1)}</a>',
-            e,
-        )
-        res.append(e)
-    return "".join(res)
+    """One line of inline Markdown (a verdict, a caption, the subtitle) to HTML, as above."""
+    return _md().renderInline(s)
 
 
 def _png_data_uri(path: str) -> str:
