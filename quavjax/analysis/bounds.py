@@ -258,7 +258,7 @@ class BoundMetric:
         inside = jnp.all((sig.chi >= ex.box_low) & (sig.chi <= ex.box_high))
         a = ex.a
         r = dL2 + a * L2  # (3.26): dL2/dt <= -a L2 + c  <=>  r <= c
-        base = 0.5 * params.beta * ex.psi_star**2 + 1.0 / params.gamma
+        base = theory.c_base(ex.psi_star, params.beta, params.gamma)  # (3.26) without the NN error
         local = r - (base + 0.5 * eps2)
         scale = jnp.abs(dL2) + jnp.abs(a * L2) + base + 0.5 * eps2
         e1n = jnp.sqrt(jnp.sum(sig.e1**2))
@@ -286,7 +286,7 @@ class BoundMetric:
         a = ex.a
         pos = k >= 1  # the envelope equals L2(0) at t = 0: only t > 0 counts
         decay = jnp.exp(-a * t)
-        grow = jnp.where(pos, -jnp.expm1(-a * t) / a, 1.0)  # (1 - e^{-at})/a
+        grow = jnp.where(pos, theory.envelope_gain(t, a), 1.0)  # (1 - e^{-at})/a
         env = decay * c.L2_0 + ex.c_env * grow  # (3.27)
         ratio = jnp.where(pos, L2 / env, -jnp.inf)
         need = jnp.where(pos, (L2 - decay * c.L2_0) / grow, -jnp.inf)
@@ -628,11 +628,11 @@ def run_bound_check(
     a_np = np.asarray(a)
     ps = np.asarray(psi_star)
     c1 = np.asarray(c1s)
-    base = 0.5 * beta * ps**2 + 1.0 / gamma
+    base = theory.c_base(ps, beta, gamma)
     # c1 = base + 1/2 sup over the Omega points (decimated for "visited", the samples of a box)
     sup1 = np.maximum(2.0 * (c1 - base), 0.0)
     sup2 = np.maximum(sup1, r["sup_eps2"])  # plus every integration step inside Omega
-    c = base + 0.5 * sup2
+    c = base + 0.5 * sup2  # (3.26)
     if c_override is not None:
         c = np.broadcast_to(np.asarray(c_override, float), (N, C)).copy()
     bound_exists = a_np > 0
@@ -642,7 +642,7 @@ def run_bound_check(
         local_violated = bound_exists[:, None] & (r["max_local"] > rtol * r["scale_local"])
         env_violated = bound_exists[:, None] & (r["c_env_needed"] > c * (1 + rtol) + rtol * r["scale_env"])
         ult_L2_violated = bound_exists[:, None] & (r["tail_max_L2"] > c_over_a * (1 + rtol))
-        e1_bound = np.sqrt(2.0 * c_over_a)
+        e1_bound = np.where(bound_exists[:, None], theory.ultimate_e1_bound(c, a_np[:, None]), np.nan)
         ult_e1_violated = bound_exists[:, None] & (r["tail_max_e1"][:, None] > e1_bound * (1 + rtol))
     finite = np.asarray(r["finite"], bool) & (status == 0)
     any_v = ineq_violated | env_violated | ult_L2_violated | ult_e1_violated
@@ -685,7 +685,7 @@ def run_bound_check(
         L2s = np.stack([L2base + 0.5 * (psi_hat - ps[i, j]) ** 2 for j in range(C)])
         ai = a_np[i]
         if ai > 0:
-            envs = np.stack([np.exp(-ai * tt) * L2s[j, 0] + c[i, j] / ai * (-np.expm1(-ai * tt)) for j in range(C)])
+            envs = np.stack([theory.envelope(tt, L2s[j, 0], ai, c[i, j]) for j in range(C)])  # (3.27)
         else:
             envs = np.full_like(L2s, np.nan)
         return dict(sample=int(i), t=tt, L2=L2s, envelope=envs, e1=np.linalg.norm(np.asarray(tr.e1), axis=-1),
@@ -729,7 +729,7 @@ def _c_host(Psis, chis, mask, pb, basis, chunk=64):
         eps2 = np.sum((F[:, None] - pred) ** 2, -1)  # (n, C, T)
         eps2 = np.where(mask[sl, None, :], eps2, 0.0)
         psi_star = np.sum(Psis[sl] ** 2, axis=(-2, -1))
-        out[sl] = 0.5 * beta[sl, None] * psi_star**2 + 0.5 * eps2.max(-1) + 1.0 / gamma[sl, None]  # (3.26)
+        out[sl] = theory.c_base(psi_star, beta[sl, None], gamma[sl, None]) + 0.5 * eps2.max(-1)  # (3.26)
     return out
 
 

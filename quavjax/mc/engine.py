@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _xla
+from .. import _meta, _xla
 from .. import basis as rbf
 from .. import controller, plant, sim
 from ..integrate import kahan_add, rk4_increment
@@ -334,33 +334,6 @@ def _hash_arrays(h, tree):
         a = np.ascontiguousarray(np.asarray(x))
         h.update(str((a.shape, a.dtype.str)).encode())
         h.update(a.tobytes())
-
-
-def _versions():
-    import importlib.metadata as md
-    import platform
-
-    out = {"python": platform.python_version()}
-    for dist in ("quavjax", "jax", "jaxlib", "numpy"):
-        try:
-            out[dist] = md.version(dist)
-        except Exception:
-            pass
-    return out
-
-
-def _git():
-    import subprocess
-
-    path = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    try:
-        sha = subprocess.run(["git", "-C", path, "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=5, check=True).stdout.strip()
-        st = subprocess.run(["git", "-C", path, "status", "--porcelain", "--untracked-files=no"],
-                            capture_output=True, text=True, timeout=5, check=True).stdout
-        return {"commit": sha or None, "dirty": bool(st.strip())}
-    except Exception:
-        return {"commit": None, "dirty": None}
 
 
 def _json_safe(x):
@@ -662,9 +635,9 @@ def simulate_batch(
             "chunks_loaded": len(done),
             "steady_sample_steps_per_s": steady,
         },
-        "versions": _versions(),
+        "versions": _meta.versions(),
         "xla": _xla.status(),
-        "git": _git(),
+        "git": _meta.git_revision(),
         "meta": _json_safe(meta or {}),
     }
     if st is not None:

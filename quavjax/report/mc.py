@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from .. import stats
+from ..mc.engine import STATUS_NAMES
 from ..mc.results import Results, summary
 from . import style
 from .section import Figure, Section, Table
@@ -322,7 +323,7 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
     order = np.lexsort((np.arange(n), key_val, key_fail))[: min(n_worst, n)]
     cols = ["sample", "status", metric] + drawn[:6]
     wrows = []
-    names = {0: "ok", 1: "diverged", 2: "non-finite", 3: "unfinished (max_steps)"}
+    names = {**STATUS_NAMES, 3: STATUS_NAMES[3] + " (max_steps)"}
     for i in order:
         st = int(t["status"][i])
         stxt = names.get(st, str(st)) + (f" at t = {_fmt(t['fail_time'][i])} s" if st else "")
