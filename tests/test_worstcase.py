@@ -32,7 +32,7 @@ def test_objective_matches_simulate():
     z = [[0.25, 0.25, 0.25]]  # the paper's K = 0.25 in the box [0, 1]^3
     assert _values(z, "ultimate_e1")[0] == pytest.approx(e[k_ult:].max(), rel=1e-5)
     assert _values(z, "rms_e1")[0] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-5)
-    assert _values(z, "peak_thrust")[0] == pytest.approx(np.asarray(tr.thrust).max(), rel=1e-5)
+    assert _values(z, "max_thrust")[0] == pytest.approx(np.asarray(tr.thrust).max(), rel=1e-5)
 
 
 def test_a_diverging_sample_is_flagged_without_poisoning_the_batch():

@@ -12,7 +12,7 @@ integrator:
   save_dt: 0.01
 analysis:
   worst_case:
-    metric: ultimate_e1          # ultimate_e1 | max_L2_over_envelope | peak_thrust | rms_e1 | max_e1 | effort | max_tilt | cost
+    metric: ultimate_e1          # ultimate_e1 | max_L2_over_envelope | max_thrust | rms_e1 | max_e1 | effort | max_tilt | cost
     box:                         # {field: [low, high]} (vector fields: all axes, or "K[2]": [low, high])
       K: [0.0, 1.0]
       m: [0.4, 0.6]

@@ -16,16 +16,19 @@ Boxes (``make_box``) name the uncertain entries of Params searched or sampled by
 index (``metric_index``), so one compiled kernel serves every metric.
 
 Metrics (over the samples t_k = k dt, k = 0..n_steps):
-  ultimate_e1           max ||e1|| over the last 25 % of the horizon (t >= 0.75 t_final) [m]
+Each name means what the Monte Carlo table's column of that name means (quavjax.mc.metrics; tied
+by tests/test_objective_metrics.py):
+  ultimate_e1           max ||e1|| over the last 25 % of the horizon (from mc.metrics.ultimate_start) [m]
   rms_e1                sqrt(mean ||e1||^2) [m]
   max_e1                max ||e1|| [m]
-  peak_thrust           max u_p [N] (the realised thrust: clipped by thrust_max in ideal_attitude)
+  max_thrust            max u_p [N] (the realised thrust: clipped by thrust_max in ideal_attitude)
   effort                sqrt(mean ||U||^2), RMS of the requested intermediary control [m/s^2]
-  max_tilt              max angle between the requested U and e3 [rad] (> pi/2 when Uz < 0)
+  max_tilt              max angle between the realised input acceleration R e3 u_p / m and e3
+                        (= U on the intermediary model) [rad] (> pi/2 when it points down)
   max_L2_over_envelope  max L2(t) / envelope(t)   (3.27), with c of (3.26) from psi_star and
                         sup_eps in the context (NaN when a <= 0: no bound exists)
   thrust_excess         mean relu(u_p / thrust_limit - 1)^2 (smooth penalty; 0 if limit = inf)
-  tilt_excess           mean relu(tilt - tilt_limit)^2 [rad^2]
+  tilt_excess           mean relu(tilt - tilt_limit)^2 [rad^2], tilt as in max_tilt
   finite                1.0 if every metric is finite, else 0.0
 
 ``cost(metrics, weights)`` combines them into the tuning cost (tracking + effort + penalties).
@@ -44,6 +47,7 @@ import numpy as np
 
 from .. import controller, plant, theory
 from ..integrate import make_step
+from ..mc.metrics import ultimate_start
 from ..params import Params
 from ..sim import Setup, check_choice, initial_state, make_setup, signals_and_rate, steps_for
 
@@ -51,7 +55,7 @@ METRICS = (
     "ultimate_e1",
     "rms_e1",
     "max_e1",
-    "peak_thrust",
+    "max_thrust",
     "effort",
     "max_tilt",
     "max_L2_over_envelope",
@@ -66,7 +70,7 @@ class Metrics(NamedTuple):
     ultimate_e1: jnp.ndarray
     rms_e1: jnp.ndarray
     max_e1: jnp.ndarray
-    peak_thrust: jnp.ndarray
+    max_thrust: jnp.ndarray
     effort: jnp.ndarray
     max_tilt: jnp.ndarray
     max_L2_over_envelope: jnp.ndarray
@@ -150,16 +154,17 @@ def _safe_sqrt(x):
     return jnp.sqrt(jnp.maximum(x, _TINY))  # zero gradient below _TINY, never inf * 0 = NaN
 
 
-def _tilt_of(U):
-    """Angle between the requested U and e3: atan2(||U_xy||, Uz) in [0, pi]."""
-    return jnp.arctan2(_safe_sqrt(U[0] ** 2 + U[1] ** 2), U[2])
+def _tilt_of(a):
+    """Angle between a and e3: atan2(||a_xy||, a_z) in [0, pi] (differentiable; mc.metrics.MaxTilt
+    streams the same angle as an arccos)."""
+    return jnp.arctan2(_safe_sqrt(a[0] ** 2 + a[1] ** 2), a[2])
 
 
 class _Acc(NamedTuple):
     sum_e1sq: jnp.ndarray
     max_e1: jnp.ndarray
     ult_e1: jnp.ndarray
-    peak_thrust: jnp.ndarray
+    max_thrust: jnp.ndarray
     sum_Usq: jnp.ndarray
     max_tilt: jnp.ndarray
     max_ratio: jnp.ndarray
@@ -170,7 +175,7 @@ class _Acc(NamedTuple):
 def _rollout(params: Params, ctx: Context, cfg: SimConfig) -> Metrics:
     setup = ctx.setup
     dt, n = cfg.dt, cfg.n_steps
-    k_ult = int(math.ceil(0.75 * n - 1e-9))  # first sample of the last 25 %
+    k_ult = ultimate_start(n)  # first sample of the last 25 %, as the table's ultimate_e1
     dtype = jnp.result_type(params.kappa1)
 
     def sig_at(t, y):
@@ -189,7 +194,7 @@ def _rollout(params: Params, ctx: Context, cfg: SimConfig) -> Metrics:
         sig = sig_at(t, y)[0]
         e1sq = jnp.sum(sig.e1 * sig.e1)
         e1n = _safe_sqrt(e1sq)
-        tilt = _tilt_of(sig.U)
+        tilt = _tilt_of(sig.accel_in)  # the realised input, as the table's max_tilt
         env = theory.envelope(t, L2_0, a_safe, c)  # (3.27)
         ratio = sig.L2 / env
         thr_ex = jax.nn.relu(sig.thrust / ctx.thrust_limit - 1.0) ** 2
@@ -198,7 +203,7 @@ def _rollout(params: Params, ctx: Context, cfg: SimConfig) -> Metrics:
             acc.sum_e1sq + e1sq,
             jnp.maximum(acc.max_e1, e1n),
             jnp.where(k >= k_ult, jnp.maximum(acc.ult_e1, e1n), acc.ult_e1),
-            jnp.maximum(acc.peak_thrust, sig.thrust),
+            jnp.maximum(acc.max_thrust, sig.thrust),
             acc.sum_Usq + jnp.sum(sig.U * sig.U),
             jnp.maximum(acc.max_tilt, tilt),
             jnp.maximum(acc.max_ratio, ratio),
@@ -224,7 +229,7 @@ def _rollout(params: Params, ctx: Context, cfg: SimConfig) -> Metrics:
         ultimate_e1=acc.ult_e1,
         rms_e1=_safe_sqrt(acc.sum_e1sq / cnt),
         max_e1=acc.max_e1,
-        peak_thrust=acc.peak_thrust,
+        max_thrust=acc.max_thrust,
         effort=_safe_sqrt(acc.sum_Usq / cnt),
         max_tilt=acc.max_tilt,
         max_L2_over_envelope=jnp.where(a_ok, acc.max_ratio, jnp.nan),

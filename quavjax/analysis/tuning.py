@@ -33,7 +33,7 @@ from . import objective as ob
 
 OBJECTIVES = ("mean", "softmax")
 DEFAULT_GAIN_BOUNDS = {"kappa1": (0.51, 50.0), "kappa2": (1.01, 50.0), "gamma": (0.01, 50.0), "beta": (0.01, 50.0)}
-_REPORT_METRICS = ("rms_e1", "ultimate_e1", "effort", "peak_thrust", "max_tilt", "thrust_excess", "tilt_excess")
+_REPORT_METRICS = ("rms_e1", "ultimate_e1", "effort", "max_thrust", "max_tilt", "thrust_excess", "tilt_excess")
 
 
 @dataclasses.dataclass

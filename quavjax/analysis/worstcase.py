@@ -42,7 +42,7 @@ from ..params import Params, paper_params
 from ..sim import check_choice, simulate
 from . import objective as ob
 
-WORST_CASE_METRICS = ("ultimate_e1", "max_L2_over_envelope", "peak_thrust", "rms_e1", "max_e1",
+WORST_CASE_METRICS = ("ultimate_e1", "max_L2_over_envelope", "max_thrust", "rms_e1", "max_e1",
                       "effort", "max_tilt", "cost")
 METHODS = ("auto", "gradient", "cem")
 

@@ -154,6 +154,12 @@ class MaxE1After:
         return {"max_e1_after": jnp.sqrt(carry)}  # NaN if the window was never reached (failed early)
 
 
+def ultimate_start(n_steps: int, fraction: float = 0.25) -> int:
+    """The first step of the 'ultimate' window, the last ``fraction`` of the horizon: every
+    ultimate_* quantity (the table's and the analyses' objective) starts here."""
+    return n_steps - int(round(fraction * n_steps))
+
+
 @dataclasses.dataclass(frozen=True)
 class UltimateE1:
     """ultimate_e1 [m] (max) and ultimate_rms_e1 [m] of ||e1|| over the last ``fraction`` of the
@@ -163,7 +169,7 @@ class UltimateE1:
     name: ClassVar[str] = "ultimate_e1"
 
     def _k0(self, ctx):
-        return ctx.n_steps - int(round(self.fraction * ctx.n_steps))
+        return ultimate_start(ctx.n_steps, self.fraction)
 
     def init(self, sig, y, ctx):
         return (jnp.zeros((), sig.e1.dtype), jnp.zeros((), sig.e1.dtype))

@@ -9,7 +9,7 @@ import math
 from . import style
 from .section import Figure, Section, Table
 
-_UNITS = {"ultimate_e1": "m", "rms_e1": "m", "max_e1": "m", "peak_thrust": "N", "effort": "m/s^2",
+_UNITS = {"ultimate_e1": "m", "rms_e1": "m", "max_e1": "m", "max_thrust": "N", "effort": "m/s^2",
           "max_tilt": "rad", "max_L2_over_envelope": "-", "cost": "-"}
 _LABEL = {"gradient": "projected gradient ascent (Adam)", "cem": "cross-entropy method", "mc": "pure Monte Carlo"}
 
