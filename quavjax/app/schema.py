@@ -136,7 +136,7 @@ class QuavjaxConfig:
     description: str = ""
     analyses: List[str] = field(default_factory=lambda: ["paper"])
     precision: str = "float32"  # float32 or float64 (turns on x64 before any array exists)
-    progress: bool = True
+    progress: Optional[bool] = None  # null: a progress line on stderr when it is a terminal; true / false
     params: ParamsCfg = field(default_factory=ParamsCfg)  # type: ignore[valid-type]
     integrator: IntegratorCfg = field(default_factory=IntegratorCfg)
     model: ModelCfg = field(default_factory=ModelCfg)

@@ -41,7 +41,7 @@ from typing import Any, Optional, Sequence
 import jax
 
 from . import engine
-from .progress import _fmt_time
+from .progress import _fmt_time, progress_enabled
 from .results import Results, _atomic_write_text
 from .store import ChunkStore, _claim, _read_json, pid_alive
 
@@ -307,7 +307,7 @@ def _launch_and_wait(c, store, missing, workers, executor, executor_options, pro
     jobs = [ex.submit(work, c, share, k, status_dir) for k, share in enumerate(shares)]
     if on_submit is not None:
         on_submit(jobs, shares)
-    show = sys.stderr.isatty() if progress is None else bool(progress)
+    show = progress_enabled(progress)
     total = sum(min((i + 1) * c.chunk, c.n) - i * c.chunk for i in missing)
     last = 0.0
     try:

@@ -370,7 +370,7 @@ def simulate_batch(
     worst_by: str = "max_e1_after",
     extras=None,
     out_dir: Optional[str] = None,
-    progress: bool = True,
+    progress: Optional[bool] = None,
     devices=None,
     blowup: float = 1e6,
     compensated: bool = False,
@@ -415,7 +415,8 @@ def simulate_batch(
       key); a rerun with the same inputs resumes (finished chunks are loaded, not recomputed);
       a chunk of another run is refused (ValueError), one without a key recomputed. Two
       processes may compute the same run into one out_dir (quavjax/mc/store.py).
-    progress: a progress line over chunks on stderr (samples/s, sample-steps/s, ETA).
+    progress: a progress line over chunks on stderr (samples/s, sample-steps/s, ETA): None (the
+      default) when stderr is a terminal, True always (at most ~20 lines into a file), False never.
     devices: None (all local devices), an int (the first n) or a list of devices; each chunk is
       split into one contiguous share per device, all run by the same single-device program.
     blowup: a sample whose |state component| exceeds this is flagged diverged (status 1).
