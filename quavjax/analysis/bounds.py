@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._meta import jsonable
 from .. import basis as rbf
 from .. import controller, plant, theory
 from .. import stats
@@ -439,7 +440,7 @@ class BoundCheckResult:
             for k in keys:
                 v = np.asarray(t[k], float)
                 if self.n == 1:
-                    d[k] = _jsonable(v[0])
+                    d[k] = jsonable(v[0])
                 else:
                     d[k] = stats.percentiles(v, (0, 50, 100), level=None)
             d["bound_exists"] = bool(t["bound_exists"][0]) if self.n == 1 else int(t["bound_exists"].sum())
@@ -447,7 +448,7 @@ class BoundCheckResult:
             d["verdict"] = self.verdict(ch)
             out["choices"][ch] = d
         out["counterexamples"] = [
-            {k: _jsonable(v) for k, v in ce.items() if k != "trace"} for ce in self.counterexamples
+            {k: jsonable(v) for k, v in ce.items() if k != "trace"} for ce in self.counterexamples
         ]
         return out
 
@@ -478,26 +479,6 @@ class BoundCheckResult:
         if nf:
             parts.append(f"{nf}/{n} samples diverged (non-finite L2)")
         return "; ".join(parts) + "."
-
-
-def _jsonable(v):
-    if isinstance(v, (np.ndarray, jnp.ndarray)):
-        v = np.asarray(v)
-        if v.ndim == 0:
-            return _jsonable(v.item())
-        return [_jsonable(x) for x in v.tolist()]
-    if isinstance(v, (np.floating, float)):
-        v = float(v)
-        return v if math.isfinite(v) else (None if math.isnan(v) else ("inf" if v > 0 else "-inf"))
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (np.bool_,)):
-        return bool(v)
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _jsonable(x) for k, x in v.items()}
-    return v
 
 
 def run_bound_check(

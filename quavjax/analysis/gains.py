@@ -57,6 +57,7 @@ from typing import Optional
 
 import numpy as np
 
+from .._meta import jsonable
 from .. import stats
 from ..params import Params, broadcast_batch, paper_params
 
@@ -196,19 +197,7 @@ class GainResult:
         t = self.table
         counts = {c: int((t["cls"] == c).sum()) for c in CLASSES}
         return {"name": self.name, "n": self.n, "config": self.config, "counts": counts,
-                "rates": _jsonable(self.rates()), "verdicts": self.verdicts()}
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (np.floating, float)):
-        return float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    return x
+                "rates": jsonable(self.rates()), "verdicts": self.verdicts()}
 
 
 def run_gain_conditions(
