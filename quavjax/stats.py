@@ -2,9 +2,17 @@
 size a target rate needs, rates of boolean masks, percentiles with their sample counts, the
 standard normal quantile.
 
-NumPy only (no SciPy at run time), host code (nothing here is traced by jit). The regularised
-incomplete beta function is evaluated with the Lentz continued fraction (as in Numerical
-Recipes, betacf) and inverted by bisection, which is monotone and cannot fail to converge.
+Host code (nothing here is traced by jit). The special functions are SciPy's:
+scipy.special.ndtri, betainc / betaincc and their inverses betaincinv / betainccinv. The
+Clopper-Pearson ends are the quantiles SciPy's binomtest(k, n).proportion_ci(method="exact")
+defines (the lower end where the beta CDF is the tail, the upper end where its complement is,
+as beta.ppf / beta.isf), evaluated with betaincinv / betainccinv: within 23 ulps of the exact
+quantile on 348 ends with n <= 2000 checked in integer arithmetic, where binomtest's own
+values are off by up to 1.8e-8 relative. The binomial tails are evaluated from p without
+forming 1 - p. One piece stays hand-written: ``samples_needed`` decides ties and near-ties of
+P(X <= f; n, rate) against 1 - confidence in exact integer arithmetic, since a float64 tail
+cannot (with alpha within 2^-53 of the exact tail, SciPy's betaincc decided 13 of 256 sampled
+near-ties the wrong way).
 
 Which interval is which: ``clopper_pearson(..., alternative="two-sided")`` is the exact central
 interval (coverage >= level for every true rate and n). The default ``alternative="auto"``
@@ -24,6 +32,7 @@ import math
 from fractions import Fraction
 
 import numpy as np
+from scipy import special as _sp
 
 __all__ = [
     "ndtri",
@@ -49,127 +58,21 @@ def _check_level(level, name="level"):
     return level
 
 
-# Acklam's rational approximation of the standard normal quantile (relative error < 1.2e-9).
-_A = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02, 1.383577518672690e02,
-      -3.066479806614716e01, 2.506628277459239e00)
-_B = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02, 6.680131188771972e01,
-      -1.328068155288572e01)
-_C = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00, -2.549732539343734e00,
-      4.374664141464968e00, 2.938163982698783e00)
-_D = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
-_P_LOW = 0.02425
-
-
-def _ndtri_tail(pp):
-    """Acklam's tail formula for pp in (0, _P_LOW]: the (negative) quantile of pp."""
-    q = np.sqrt(-2.0 * np.log(pp))
-    return (((((_C[0] * q + _C[1]) * q + _C[2]) * q + _C[3]) * q + _C[4]) * q + _C[5]) / (
-        (((_D[0] * q + _D[1]) * q + _D[2]) * q + _D[3]) * q + 1.0
-    )
-
-
 def ndtri(p):
-    """Standard normal quantile Phi^{-1}(p), elementwise, float64 (NumPy, host code).
+    """Standard normal quantile Phi^{-1}(p), elementwise, float64: scipy.special.ndtri.
 
-    p = 0 gives -inf and p = 1 gives +inf exactly; p outside [0, 1] and NaN give NaN. Inside
-    (0, 1), Acklam's rational approximation: relative error below 1.2e-9 for 2.2e-308 <= p
-    <= 1 - 2^-53 (2.2e-308 is the smallest normal float64), below 2e-9 for subnormal p down to
-    5e-324 (measured against scipy.special.ndtri; checked in tests/test_stats.py). The upper
-    tail uses 1 - p, which is exact in float64 for p >= 1/2, and the symmetry
-    Phi^{-1}(p) = -Phi^{-1}(1 - p). Returns an array of p's shape (a 0-d input gives a NumPy
-    scalar).
+    p = 0 gives -inf and p = 1 gives +inf exactly; p outside [0, 1] and NaN give NaN. Returns an
+    array of p's shape (a 0-d input gives a NumPy scalar).
     """
-    p = np.asarray(p, dtype=np.float64)
-    x = np.full(p.shape, np.nan)
-    mid = (p > _P_LOW) & (p < 1.0 - _P_LOW)
-    low = (p > 0.0) & (p <= _P_LOW)
-    high = (p >= 1.0 - _P_LOW) & (p < 1.0)
-    q = p[mid] - 0.5
-    r = q * q
-    x[mid] = ((((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r + _A[5]) * q) / (
-        ((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r + _B[4]) * r + 1.0
-    )
-    x[low] = _ndtri_tail(p[low])
-    x[high] = -_ndtri_tail(1.0 - p[high])
-    x[p == 0.0] = -np.inf
-    x[p == 1.0] = np.inf
-    return x[()]
-
-
-def _betacf(a: float, b: float, x: float) -> float:
-    """Continued fraction of the incomplete beta function (modified Lentz)."""
-    tiny = 1e-300
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c = 1.0
-    d = 1.0 - qab * x / qap
-    d = tiny if abs(d) < tiny else d
-    d = 1.0 / d
-    h = d
-    max_iter = 10_000 + int(20 * math.sqrt(max(a, b)))
-    for m in range(1, max_iter + 1):
-        m2 = 2 * m
-        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
-        d = 1.0 + aa * d
-        d = tiny if abs(d) < tiny else d
-        c = 1.0 + aa / c
-        c = tiny if abs(c) < tiny else c
-        d = 1.0 / d
-        h *= d * c
-        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
-        d = 1.0 + aa * d
-        d = tiny if abs(d) < tiny else d
-        c = 1.0 + aa / c
-        c = tiny if abs(c) < tiny else c
-        d = 1.0 / d
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < 1e-15:
-            return h
-    raise RuntimeError(f"betainc continued fraction did not converge (a={a}, b={b}, x={x})")
-
-
-def _stirling_corr(x: float) -> float:
-    """lgamma(x) - [(x - 1/2) log x - x + log(2 pi)/2], accurate for x >= 10."""
-    r = 1.0 / (x * x)
-    return (1.0 / 12 - r * (1.0 / 360 - r * (1.0 / 1260 - r * (1.0 / 1680 - r / 1188)))) / x
-
-
-_BIG = 10.0
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
-
-
-def _log_front(a: float, b: float, x: float, y: float) -> float:
-    """log[ x^a y^b / B(a, b) ], y = 1 - x, without the cancellation of large lgammas."""
-    if a >= _BIG and b >= _BIG:
-        s = a + b
-        lam = s * x - a  # = b - s*y
-        return (
-            a * math.log1p(lam / a)
-            + b * math.log1p(-lam / b)
-            + 0.5 * math.log(a * b / s)
-            - _HALF_LOG_2PI
-            - (_stirling_corr(a) + _stirling_corr(b) - _stirling_corr(a + b))
-        )
-    small, large = (a, b) if a < b else (b, a)
-    if large >= _BIG:
-        # lgamma(large + small) - lgamma(large) by Stirling, no cancellation of O(large log large)
-        d = (
-            (large - 0.5) * math.log1p(small / large)
-            + small * math.log(large + small)
-            - small
-            + _stirling_corr(large + small)
-            - _stirling_corr(large)
-        )
-        return a * math.log(x) + b * math.log(y) + d - math.lgamma(small)
-    return (
-        math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log(y)
-    )
+    return _sp.ndtri(np.asarray(p, dtype=np.float64))[()]
 
 
 def betainc(a: float, b: float, x: float, y: float | None = None) -> float:
     """Regularised incomplete beta I_x(a, b) for a, b > 0, x in [0, 1] (scalar, float64).
 
-    y: optionally 1 - x given exactly (avoids losing digits when x is close to 1).
+    y: optionally 1 - x given exactly (avoids losing digits when x is close to 1): for y < x the
+    value is the complement 1 - I_y(b, a), scipy.special.betaincc(b, a, y), evaluated from y;
+    otherwise scipy.special.betainc(a, b, x).
     """
     a, b, x = float(a), float(b), float(x)
     y = 1.0 - x if y is None else float(y)
@@ -181,14 +84,13 @@ def betainc(a: float, b: float, x: float, y: float | None = None) -> float:
         return 0.0
     if y <= 0.0:
         return 1.0
-    front = math.exp(_log_front(a, b, x, y))
-    if x < (a + 1.0) / (a + b + 2.0):
-        return front * _betacf(a, b, x) / a
-    return 1.0 - front * _betacf(b, a, y) / b
+    if y < x:
+        return float(_sp.betaincc(b, a, y))
+    return float(_sp.betainc(a, b, x))
 
 
 def beta_quantile(q: float, a: float, b: float) -> float:
-    """x with I_x(a, b) = q, by bisection (I_x is increasing in x)."""
+    """x with I_x(a, b) = q: scipy.special.betaincinv (q = 0 gives 0, q = 1 gives 1)."""
     q = float(q)
     if not (0.0 <= q <= 1.0):
         raise ValueError(f"beta_quantile needs q in [0, 1], got {q}")
@@ -196,22 +98,18 @@ def beta_quantile(q: float, a: float, b: float) -> float:
         return 0.0
     if q == 1.0:
         return 1.0
-    lo, hi = 0.0, 1.0
-    for _ in range(400):
-        mid = 0.5 * (lo + hi)
-        if mid <= lo or mid >= hi:
-            break
-        if betainc(a, b, mid) < q:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-15 * hi:
-            break
-    return 0.5 * (lo + hi)
+    return float(_sp.betaincinv(float(a), float(b), q))
+
+
+def _beta_isf(tail: float, a: float, b: float) -> float:
+    """x with 1 - I_x(a, b) = tail (the upper quantile, from the tail probability itself, not
+    from 1 - tail rounded; what scipy.stats.beta.isf defines): scipy.special.betainccinv."""
+    return float(_sp.betainccinv(float(a), float(b), float(tail)))
 
 
 def binom_cdf(k: int, n: int, p: float) -> float:
-    """P(X <= k) for X ~ Binomial(n, p) = I_{1-p}(n-k, k+1)."""
+    """P(X <= k) for X ~ Binomial(n, p) = I_{1-p}(n-k, k+1) = 1 - I_p(k+1, n-k), evaluated from
+    p (scipy.special.betaincc(k + 1, n - k, p): 1 - p is never formed)."""
     k, n, p = int(k), int(n), float(p)
     if k < 0:
         return 0.0
@@ -221,7 +119,21 @@ def binom_cdf(k: int, n: int, p: float) -> float:
         return 1.0
     if p >= 1.0:
         return 0.0
-    return betainc(n - k, k + 1, 1.0 - p, p)
+    return float(_sp.betaincc(k + 1, n - k, p))
+
+
+def _binom_sf(k: int, n: int, p: float) -> float:
+    """P(X > k) for X ~ Binomial(n, p) = I_p(k+1, n-k) (not 1 - binom_cdf: no cancellation)."""
+    k, n, p = int(k), int(n), float(p)
+    if k < 0:
+        return 1.0
+    if k >= n:
+        return 0.0
+    if p <= 0.0:
+        return 0.0
+    if p >= 1.0:
+        return 1.0
+    return float(_sp.betainc(k + 1, n - k, p))
 
 
 def _check_kn(k, n):
@@ -270,7 +182,7 @@ def clopper_pearson(k, n, level: float = 0.95, *, alternative: str = "auto"):
         alternative = "less" if k == 0 else ("greater" if k == n else "two-sided")
     if alternative == "two-sided":
         lo = 0.0 if k == 0 else beta_quantile(alpha / 2, k, n - k + 1)
-        hi = 1.0 if k == n else beta_quantile(1 - alpha / 2, k + 1, n - k)
+        hi = 1.0 if k == n else _beta_isf(alpha / 2, k + 1, n - k)
     elif alternative == "less":
         lo = 0.0
         if k == n:
@@ -278,7 +190,7 @@ def clopper_pearson(k, n, level: float = 0.95, *, alternative: str = "auto"):
         elif k == 0:
             hi = -math.expm1(math.log(alpha) / n)  # 1 - alpha^(1/n), exact
         else:
-            hi = beta_quantile(level, k + 1, n - k)
+            hi = _beta_isf(alpha, k + 1, n - k)
     else:  # greater
         hi = 1.0
         if k == 0:
@@ -317,7 +229,7 @@ def interval_guarantee(n, level: float = 0.95, alternative: str = "auto") -> dic
         return dict(coverage=level, upper_level=level, lower_level=1.0)
     if alternative == "greater":
         return dict(coverage=level, upper_level=1.0, lower_level=level)
-    h1 = 1.0 if n == 1 else beta_quantile(1.0 - alpha / 2, 2, n - 1)
+    h1 = 1.0 if n == 1 else _beta_isf(alpha / 2, 2, n - 1)
     cov = 1.0 - 1.5 * alpha if h1 < 0.5 else 1.0 - 2.0 * alpha
     # rounded to 12 digits so that 0.95 gives 0.925, not 0.9249999999999999
     return dict(coverage=max(round(cov, 12), 0.0), upper_level=level, lower_level=level)
@@ -328,10 +240,15 @@ _EXACT_BITS = 4_000_000  # largest n * log2(denominator of rate) resolved in int
 
 def _cdf_le_alpha(f: int, n: int, rate: float, alpha: float, alpha_exact) -> bool:
     """P(X <= f; n, rate) <= alpha, X ~ Binomial(n, rate), with rate and alpha taken as the
-    exact binary numbers they are. Decided in float64 unless the two sides agree to 1e-8
-    (a tie or a near-tie); then in exact integer arithmetic when n * log2(denominator of
-    rate) <= 4e6 bits (rate = 1/2: n up to 2e6; rate = 0.01, a 60-bit denominator: n up to 6.7e4),
-    else in float64."""
+    exact binary numbers they are. Decided in float64 (binom_cdf, SciPy's betaincc) unless the
+    two sides agree to 1e-8 (a tie or a near-tie); then in exact integer arithmetic when
+    n * log2(denominator of rate) <= 4e6 bits (rate = 1/2: n up to 2e6; rate = 0.01, a 60-bit
+    denominator: n up to 6.7e4), else in float64.
+
+    The exact branch is hand-written on purpose: no float64 tail can decide a tie, and near one
+    SciPy's is not enough either (with alpha on the 2^-53 grid either side of the exact tail,
+    betaincc decided 13 of 256 sampled near-ties the wrong way, binom.cdf 57).
+    """
     if f == 0:
         c = math.exp(n * math.log1p(-rate))  # (1 - rate)^n
     else:
@@ -567,10 +484,10 @@ def _binom_quantile_rank(n, p, tail, lower):
         return best
     best = None
     lo, hi = 1, n
-    # P(Bin >= r) = 1 - cdf(r-1), decreasing in r: smallest r with 1 - cdf(r-1) <= tail
+    # P(Bin >= r) = P(Bin > r-1), decreasing in r: smallest r with it <= tail
     while lo <= hi:
         mid = (lo + hi) // 2
-        if 1.0 - binom_cdf(mid - 1, n, p) <= tail:
+        if _binom_sf(mid - 1, n, p) <= tail:
             best = mid
             hi = mid - 1
         else:

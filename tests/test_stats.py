@@ -235,3 +235,75 @@ def test_rate_with_ci_names_its_interval():
     assert rl["lo"] == 0 and rl["interval"] == "one-sided upper bound" and "upper bound" in stats.describe_rate(rl)
     with pytest.raises(ValueError, match="alternative"):
         stats.interval_guarantee(10, 0.95, "both")
+
+
+# --- issue 15, item 3: the special functions are SciPy's; the exact tie piece stays
+
+
+def _tail_ge_exact(k, n, x):
+    """P(Bin(n, x) >= k) for the binary number x, exactly (= I_x(k, n - k + 1))."""
+    a, d = Fraction(x).as_integer_ratio()
+    return Fraction(sum(math.comb(n, j) * a**j * (d - a) ** (n - j) for j in range(k, n + 1)), d**n)
+
+
+def test_clopper_pearson_ends_within_a_few_ulps_of_exact():
+    # error in x = (F(x) - target) / pdf(x), F the exact beta tail at the float x: SciPy's
+    # betaincinv / betainccinv (measured max 23 ulps over 348 ends, n <= 2000; the bisection
+    # they replace: 426 ulps; binomtest's beta.ppf: 1.8e-8 relative)
+    worst = 0.0
+    for n in (1, 2, 7, 30, 120, 300):
+        for k in sorted({0, 1, 2, n // 3, n // 2, n - 1, n} & set(range(n + 1))):
+            for level in (0.9, 0.95, 0.99):
+                alpha = 1 - level
+                lo, hi = stats.clopper_pearson(k, n, level, alternative="two-sided")
+                ends = []
+                if k > 0:
+                    ends.append((lo, _tail_ge_exact(k, n, lo) - Fraction(alpha / 2), (k, n - k + 1)))
+                if k < n:
+                    ends.append((hi, _tail_ge_exact(k + 1, n, hi) - (1 - Fraction(alpha / 2)), (k + 1, n - k)))
+                for x, resid, (a, b) in ends:
+                    ulps = abs(float(resid) / scipy_stats.beta.pdf(x, a, b)) / np.spacing(x)
+                    worst = max(worst, ulps)
+    assert worst < 64, worst
+
+
+def test_binom_cdf_and_sf_from_p_without_cancellation():
+    for k, n, p in [(0, 10, 0.3), (3, 300, 1e-6), (1, 5, 1e-12), (17, 100, 0.2), (99, 200, 0.5), (2, 40, 0.9)]:
+        ex = 1 - _tail_ge_exact(k + 1, n, p)
+        assert stats.binom_cdf(k, n, p) == pytest.approx(float(ex), rel=1e-15)
+        assert stats._binom_sf(k, n, p) == pytest.approx(float(1 - ex), rel=1e-14, abs=1e-300)
+    assert stats.binom_cdf(-1, 5, 0.3) == 0.0 and stats.binom_cdf(5, 5, 0.3) == 1.0
+    assert stats._binom_sf(-1, 5, 0.3) == 1.0 and stats._binom_sf(5, 5, 0.3) == 0.0
+    # betainc with y = 1 - x exact is the complement evaluated from y
+    assert stats.betainc(3, 4, 1 - 1e-3, 1e-3) == scipy_special.betaincc(4, 3, 1e-3)
+    assert stats.beta_quantile(0.0, 2, 3) == 0.0 and stats.beta_quantile(1.0, 2, 3) == 1.0
+    with pytest.raises(ValueError, match="q in"):
+        stats.beta_quantile(1.5, 2, 3)
+
+
+def test_order_statistic_rank_at_an_exact_tie():
+    # P(Bin(1, p) >= 1) = p: at p = tail = 0.05 rank 1 bounds the quantile (the former
+    # 1 - cdf form gave 1 - 0.95 = 0.050000000000000044 > 0.05 and no rank)
+    assert stats._binom_quantile_rank(1, 0.05, 0.05, lower=False) == 1
+
+
+def test_near_ties_decided_exactly():
+    # alpha on the 2^-53 grid either side of the exact tail P(X <= f; n, rate): float64 cannot
+    # decide these (SciPy's betaincc got 13 of 256 such decisions wrong, 3 of the 60 here);
+    # _cdf_le_alpha must agree with the exact comparison every time
+    rng = np.random.default_rng(1)
+    checked = 0
+    while checked < 60:
+        rate = float(rng.uniform(0.001, 0.6))
+        n = int(rng.integers(2, 200))
+        f = int(rng.integers(0, max(1, int(2 * n * rate))))
+        if f >= n:
+            continue
+        tail = 1 - _tail_ge_exact(f + 1, n, rate)
+        if not (Fraction(1, 10**6) < tail < Fraction(1, 2)):
+            continue
+        g = math.floor(tail * 2**53)
+        for m in (g, g + 1):
+            alpha_exact = Fraction(m, 2**53)
+            assert stats._cdf_le_alpha(f, n, rate, float(alpha_exact), alpha_exact) == (tail <= alpha_exact)
+            checked += 1
