@@ -1,4 +1,4 @@
-"""Sampling designs and ``sample(spec, n, seed)``: NumPy only, float64, deterministic in the seed.
+"""Sampling designs and ``sample(spec, n, seed)``: NumPy / SciPy, float64, deterministic in the seed.
 
 Every design first makes points u in [0, 1)^d (d = the spec's drawn dimensions), then maps
 each column through its distribution's inverse CDF, so random, Latin hypercube and Sobol
@@ -6,12 +6,15 @@ draws share one code path:
 
 - random: i.i.d. uniforms from ``numpy.random.default_rng(seed)``, drawn row by row, so the
   first m rows of an n-sample draw equal an m-sample draw with the same seed.
-- lhs: Latin hypercube, one random permutation of the n strata per dimension, a uniform
-  position inside each stratum (McKay, Beckman & Conover 1979).
-- sobol: the Sobol sequence (Joe & Kuo direction numbers, Gray-code order, 32 bits) with a
-  random linear matrix scramble and a digital shift (Matousek 1998), which keeps every
-  (t, m, s)-net property: for n = 2^m each 1-D projection has exactly one point in each of
-  the n intervals [k/n, (k+1)/n). Point i depends only on i and the seed.
+- lhs: Latin hypercube (McKay, Beckman & Conover 1979), ``scipy.stats.qmc.LatinHypercube``
+  seeded with ``numpy.random.default_rng(seed)``: one random permutation of the n strata per
+  dimension, a uniform position inside each stratum.
+- sobol: ``scipy.stats.qmc.Sobol`` with 32 bits (Joe & Kuo direction numbers, Gray-code
+  order, up to 2^32 points and 21201 dimensions), scrambled by SciPy's random linear matrix
+  scramble plus digital shift (LMS, Matousek 1998) drawn from
+  ``numpy.random.default_rng(seed)``. The scramble keeps every (t, m, s)-net property: for
+  n = 2^m each 1-D projection has exactly one point in each of the n intervals
+  [k/n, (k+1)/n). Point i depends only on i and the seed (``start`` fast-forwards).
 - grid: full factorial; uniform / loguniform levels include both ends; normal and
   truncnormal levels are the quantiles (k + 1/2)/L; a choice's levels are its values.
 """
@@ -19,23 +22,26 @@ draws share one code path:
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Optional
 
 import numpy as np
+from scipy.special import ndtr
+from scipy.stats import qmc
 
 from ..params import VECTOR_FIELDS, Params, check_params, field_names
 from ..reference import make_reference
 from ..stats import ndtri
-from . import _sobol_table
 from .spec import Dist, UncertaintySpec
 
 # --- inverse CDFs ----------------------------------------------------------------------------
 
-# the normal quantile is stats.ndtri (Acklam's rational approximation, -inf / +inf at 0 / 1)
+# the normal quantile is stats.ndtri (scipy.special.ndtri, -inf / +inf at 0 / 1)
 
 
 def _ncdf(x: float) -> float:
-    return 0.5 * math.erfc(-x / math.sqrt(2.0))
+    """Standard normal CDF (scipy.special.ndtr)."""
+    return float(ndtr(x))
 
 
 def transform(dist: Dist, u: np.ndarray) -> np.ndarray:
@@ -90,71 +96,61 @@ def grid_levels(dist: Dist, points: int) -> np.ndarray:
 # --- point sets in [0, 1)^d ------------------------------------------------------------------
 
 SOBOL_BITS = 32
-SOBOL_MAX_DIM = len(_sobol_table.POLY)
+SOBOL_MAX_DIM = int(qmc.Sobol.MAXDIM)
 
 
-def sobol_directions(d: int, bits: int = SOBOL_BITS) -> np.ndarray:
-    """Direction integers v[j, k] (d, bits), uint64, MSB-first: v_k = m_k << (bits - k)."""
-    if d > SOBOL_MAX_DIM:
-        raise ValueError(f"the Sobol design supports at most {SOBOL_MAX_DIM} drawn dimensions, got {d}")
-    v = np.zeros((d, bits), dtype=np.uint64)
-    for j in range(d):
-        if j == 0:
-            m = [1] * bits
-        else:
-            poly = _sobol_table.POLY[j]
-            s = poly.bit_length() - 1
-            m = list(_sobol_table.MINIT[j][:s])
-            for k in range(s, bits):  # m_k = 2^s m_{k-s} ^ m_{k-s} ^ sum_i a_i 2^i m_{k-i}
-                new = m[k - s] ^ (m[k - s] << s)
-                for i in range(1, s):
-                    if (poly >> (s - i)) & 1:
-                        new ^= m[k - i] << i
-                m.append(new)
-        for k in range(bits):
-            v[j, k] = np.uint64(m[k]) << np.uint64(bits - 1 - k)
-    return v
+def _qmc_engine(cls, d: int, seed, **kw):
+    """A scipy.stats.qmc engine drawing from numpy.random.default_rng(seed) (SciPy >= 1.15 takes
+    it as ``rng``, older releases as ``seed``)."""
+    gen = np.random.default_rng(seed)
+    try:
+        return cls(d, rng=gen, **kw)
+    except TypeError:
+        return cls(d, seed=gen, **kw)
 
 
-def _scramble_directions(v: np.ndarray, rng: np.random.Generator, bits: int) -> tuple[np.ndarray, np.ndarray]:
-    """Linear matrix scramble: digits y = L x (mod 2), L random lower-triangular, unit diagonal;
-    plus a random digital shift. Returns (scrambled directions, shift)."""
-    d = v.shape[0]
-    L = np.tril(rng.integers(0, 2, size=(d, bits, bits), dtype=np.uint8), -1)
-    L[:, np.arange(bits), np.arange(bits)] = 1
-    shifts = np.arange(bits - 1, -1, -1, dtype=np.uint64)  # digit r (weight 2^-(r+1)) is bit bits-1-r
-    digits = ((v[:, :, None] >> shifts[None, None, :]) & np.uint64(1)).astype(np.uint8)  # (d, k, r)
-    ydig = (np.einsum("jrc,jkc->jkr", L.astype(np.int64), digits.astype(np.int64)) & 1).astype(np.uint64)
-    vs = np.sum(ydig << shifts[None, None, :], axis=-1, dtype=np.uint64)
-    shift = rng.integers(0, 2**bits, size=d, dtype=np.uint64)
-    return vs, shift
+def _draw(engine, n: int) -> np.ndarray:
+    with warnings.catch_warnings():
+        # n need not be a power of 2 here (the balance of a net is then partial, as documented)
+        warnings.filterwarnings("ignore", message=".*balance properties of Sobol", category=UserWarning)
+        return np.asarray(engine.random(n), dtype=np.float64)
 
 
 def sobol_points(n: int, d: int, seed: Optional[int], *, scramble: bool = True, start: int = 0) -> np.ndarray:
-    """Points start .. start + n - 1 of the (scrambled) Sobol sequence, (n, d) float64 in [0, 1).
-    Gray-code order, as SciPy's qmc.Sobol (the unscrambled points equal SciPy's)."""
-    bits = SOBOL_BITS
-    if start + n > 2**bits:
-        raise ValueError(f"the Sobol design supports at most 2^{bits} points, got {start + n}")
-    v = sobol_directions(d, bits)
-    shift = np.zeros(d, dtype=np.uint64)
+    """Points start .. start + n - 1 of the (scrambled) Sobol sequence, (n, d) float64 in [0, 1):
+    scipy.stats.qmc.Sobol(d, scramble=scramble, bits=32), its scramble drawn from
+    numpy.random.default_rng(seed) (seed None: fresh entropy; ignored when scramble=False),
+    fast-forwarded by ``start``, so a later start continues the same sequence (chunks drawn with
+    start = 0, m, 2m, ... concatenate to the full draw). Skipping is linear in start, about
+    5 ns per point at d = 12, a few per cent of drawing those points."""
+    n, d, start = int(n), int(d), int(start)
+    if d > SOBOL_MAX_DIM:
+        raise ValueError(f"the Sobol design supports at most {SOBOL_MAX_DIM} drawn dimensions, got {d}")
+    if n < 0 or start < 0:
+        raise ValueError(f"sobol_points needs n >= 0 and start >= 0, got n={n}, start={start}")
+    if start + n > 2**SOBOL_BITS:
+        raise ValueError(f"the Sobol design supports at most 2^{SOBOL_BITS} points, got {start + n}")
+    if d == 0 or n == 0:
+        return np.zeros((n, d))
     if scramble:
-        v, shift = _scramble_directions(v, np.random.default_rng(seed), bits)
-    i = np.arange(start, start + n, dtype=np.uint64)
-    g = i ^ (i >> np.uint64(1))
-    x = np.broadcast_to(shift, (n, d)).copy()
-    for k in range(bits):
-        bit = ((g >> np.uint64(k)) & np.uint64(1)).astype(bool)
-        if bit.any():
-            x[bit] ^= v[None, :, k]
-    return x.astype(np.float64) / float(2**bits)
+        eng = _qmc_engine(qmc.Sobol, d, seed, scramble=True, bits=SOBOL_BITS)
+    else:
+        eng = qmc.Sobol(d, scramble=False, bits=SOBOL_BITS)
+    if start:
+        eng.fast_forward(start)
+    return _draw(eng, n)
 
 
 def lhs_points(n: int, d: int, seed: Optional[int]) -> np.ndarray:
-    """Latin hypercube (n, d): column j = (perm_j + U) / n, a fresh permutation per column."""
-    rng = np.random.default_rng(seed)
-    perms = np.argsort(rng.random((d, n)), axis=1).T.astype(np.float64)  # (n, d)
-    return (perms + rng.random((n, d))) / n
+    """Latin hypercube (n, d): scipy.stats.qmc.LatinHypercube seeded with
+    numpy.random.default_rng(seed) (seed None: fresh entropy); column j = (perm_j - U) / n,
+    perm_j a random permutation of 1..n, U uniform in [0, 1), so each column has one point in
+    each of the n strata (a point is 1.0 only where U is 0, probability 2^-53; ``transform``
+    maps u = 1 to the upper end of the support)."""
+    n, d = int(n), int(d)
+    if d == 0 or n == 0:
+        return np.zeros((n, d))
+    return _draw(_qmc_engine(qmc.LatinHypercube, d, seed), n)
 
 
 def random_points(n: int, d: int, seed: Optional[int]) -> np.ndarray:
