@@ -56,15 +56,17 @@ def test_analytic_indices_at_fixed_seed(fun, d, S1, ST, replicates, tol):
 
 @pytest.mark.parametrize("replicates", [1, 8])
 def test_error_shrinks_from_n_to_4n(replicates):
-    # RMSE over a few seeds (a single scramble can be unlucky): the scrambled-Sobol error falls
-    # faster than Monte Carlo's n^-1/2 (which would give 0.5 from n to 4n)
+    # RMSE over 30 seeds: the error falls at least at about Monte Carlo's n^-1/2 (0.5 from n to
+    # 4n). Over 300 seeds the ratio is 0.51 with 8 replicates (each n/8 points: the rate of
+    # Monte Carlo); over 6 seeds it scattered from 0.35 to 0.75, so the bound leaves room for
+    # the 30-seed scatter, and a constant error (ratio 1) or a bias fails it
     def err(n):
         e = [np.concatenate([r.S1 - ISH_S1, r.ST - ISH_ST]) for r in
-             (sobol_indices(ishigami, 3, n, seed=s, replicates=replicates, n_boot=10) for s in range(6))]
+             (sobol_indices(ishigami, 3, n, seed=s, replicates=replicates, n_boot=10) for s in range(30))]
         return float(np.sqrt(np.mean(np.square(e))))
 
     e1, e4 = err(1024), err(4096)
-    assert e4 < 0.5 * e1, (e1, e4)
+    assert e4 < 0.65 * e1, (e1, e4)
 
 
 def test_replicate_interval_coverage():

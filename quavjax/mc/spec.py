@@ -165,8 +165,8 @@ class Dist:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items() if v is not None}
 
 
-# |sampling.ndtri(2^-53)| = 8.21 (Acklam's approximation; the exact quantile is 8.13): the
-# farthest a normal draw gets from its mean, in std, rounded up
+# |ndtri(2^-53)| = 8.2095 (scipy.special.ndtri, the exact quantile): the farthest a normal draw
+# gets from its mean, in std, rounded up
 NORMAL_Z_MAX = 8.3
 
 
