@@ -23,13 +23,14 @@ Intervals (``interval``):
 benchmarks/sobol_accuracy.py measures both on Ishigami and the Sobol G-function (analytic
 indices known; 500 independent scrambles each; benchmarks/results/sobol_accuracy.md):
     coverage of nominal 95 % intervals, pooled over the indices, at n = 256 and 1024 rows:
-    replicates = 8: 0.952 / 0.957 (Ishigami), 0.945 / 0.958 (G), every index within 0.926-0.974;
-    bootstrap (replicates = 1): 0.982 / 1.000 and 0.970 / 0.998, single indices 0.866-1.000 --
+    replicates = 8: 0.942 / 0.956 (Ishigami), 0.946 / 0.958 (G), every index within 0.924-0.976;
+    bootstrap (replicates = 1): 0.977 / 1.000 and 0.967 / 0.996, single indices 0.860-1.000 --
     mis-calibrated both ways, mostly far too wide (SALib's normal bootstrap behaves the same).
-    RMSE at n = 8192 rows against SALib 1.6 at the same cost: replicates = 1 equals it within the
-    sampling error (S1 0.99x / 1.01x, ST 0.88x / 1.15x on Ishigami / G); replicates = 8 pays for its
-    calibrated intervals with 2.0-2.2x SALib's RMSE on S1 and 3.2-3.6x on ST (a net of n / 8
-    points converges less far than one of n), still 3-6x better than i.i.d. sampling.
+    RMSE at n = 8192 rows against SALib's algorithm at the same cost: replicates = 1 equals it
+    within the sampling error (S1 0.97x / 0.89x, ST 0.91x / 1.05x on Ishigami / G); replicates = 8
+    pays for its calibrated intervals with 2.1-2.2x SALib's RMSE on S1 and 3.3-3.9x on ST (a net of
+    n / 8 points converges less far than one of n), still 3-6x better than i.i.d. sampling.
+    (Measured with scipy.stats.qmc's scrambled Sobol points.)
 So: the default (8 replicates) gives intervals that mean what they say; replicates=1 gives the
 most accurate point estimates (SALib's) with uncalibrated bootstrap intervals (mostly too wide;
 at small n some too narrow).
