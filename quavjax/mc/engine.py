@@ -650,12 +650,29 @@ def simulate_batch(
     return res
 
 
+_NAMES: dict = {}  # _output_names by the shapes and static settings it depends on
+
+
+def _shapes(tree):
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple((np.shape(x), jnp.result_type(x).str) for x in leaves)
+
+
 def _output_names(host, host_ex, setup, blowup, dtype, static) -> list[str]:
-    """Output columns in the metrics' declaration order (jit returns dicts sorted by key)."""
+    """Output columns in the metrics' declaration order (jit returns dicts sorted by key).
+    Tracing the per-sample loop for them costs ~0.2 s: kept per shapes and static settings."""
+    static = {k: v for k, v in static.items() if k not in ("integrator", "max_steps")}
+    try:
+        key = (tuple((f, np.shape(v)[1:]) for f, v in host.items()), _shapes(host_ex), _shapes(setup),
+               _shapes(blowup), np.dtype(dtype).str, tuple(sorted(static.items())))
+        hash(key)
+    except TypeError:  # an unhashable metric or reference: no cache
+        key = None
+    if key is not None and key in _NAMES:
+        return list(_NAMES[key])
     p1 = Params(**{f: jax.ShapeDtypeStruct(np.shape(v)[1:], dtype) for f, v in host.items()})
     ex1 = None if host_ex is None else jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], x.dtype), host_ex)
     names = []
-    static = {k: v for k, v in static.items() if k not in ("integrator", "max_steps")}
 
     def f(p, ex):
         out = _one_sample(p, ex, setup, blowup, **static)
@@ -663,6 +680,8 @@ def _output_names(host, host_ex, setup, blowup, dtype, static) -> list[str]:
         return out
 
     jax.eval_shape(f, p1, ex1)
+    if key is not None:
+        _NAMES[key] = tuple(names)
     return names
 
 
