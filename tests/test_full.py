@@ -1,5 +1,8 @@
-"""The `full` cascaded model: rotor mixing (2.4), the attitude law (5.5)-(5.8), the command
-shaping shared with ideal_attitude, and convergence to ideal_attitude as the inner loop speeds up."""
+"""The `full` cascaded model: rotor mixing (2.4) and its allocation at the rotor limits, the
+attitude law (5.5)-(5.8), the command shaping shared with ideal_attitude, convergence to
+ideal_attitude as the inner loop speeds up, the derivatives jax.linearize sees, and the paper's
+own case (why it cannot fly, in numbers; the paper's helix from a feasible start). The rigid body
+against an independent Newton-Euler solve: tests/test_full_rigid_body.py."""
 
 import jax
 import jax.numpy as jnp
@@ -44,19 +47,32 @@ def test_rotor_saturation():
     with jax.enable_x64(True):
         wmax = 800.0
         p = q.paper_params().replace(omega_max=np.asarray(wmax))
-        # a torque beyond what the thrust can give: the mixing asks for negative w, clipped to 0
-        w = np.asarray(full.rotor_command(4.0, jnp.array([2.0, 0.0, 0.0]), p))
-        assert w.min() == 0.0 and np.all(w <= wmax**2)
+        b = 2.98e-6
+        # a torque beyond what the thrust can give: the exact inverse asks for a negative w
         raw = np.asarray(full.unmix(4.0, jnp.array([2.0, 0.0, 0.0]), p))
-        assert raw.min() < 0.0  # the clip was active
+        assert raw.min() < 0.0
+        w = np.asarray(full.rotor_command(4.0, jnp.array([2.0, 0.0, 0.0]), p))
+        assert w.min() >= 0.0 and np.all(w <= wmax**2 * (1 + 1e-12))
+        u, tau = full.mix(jnp.asarray(w), p)
+        np.testing.assert_allclose(float(u), 4.0, rtol=1e-12)  # the thrust is kept (no clip-raised thrust)
+        assert 0 < float(tau[0]) < 2.0 and abs(float(tau[1])) < 1e-12 and abs(float(tau[2])) < 1e-12  # roll scaled
+        assert np.isclose(w.min(), 0.0, atol=1e-6) or np.isclose(w.max(), wmax**2, rtol=1e-12)  # a rotor at a limit
+        # roll-pitch before yaw: a yaw demand that does not fit is scaled away first, direction kept
+        tau_in = jnp.array([0.3, -0.2, 0.5])
+        w = np.asarray(full.rotor_command(4.0, tau_in, p))
+        u, tau = full.mix(jnp.asarray(w), p)
+        np.testing.assert_allclose(float(u), 4.0, rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(tau[:2]), [0.3, -0.2], rtol=1e-12)
+        assert 0 <= float(tau[2]) < 0.5 and w.min() >= 0.0
         # a thrust beyond 4 b omega_max^2: every rotor at omega_max, realised thrust capped
         w = np.asarray(full.rotor_command(100.0, jnp.zeros(3), p))
         np.testing.assert_allclose(w, wmax**2)
-        np.testing.assert_allclose(float(full.mix(jnp.asarray(w), p)[0]), 4 * 2.98e-6 * wmax**2, rtol=1e-12)
-        # inside the limits the clip changes nothing
+        np.testing.assert_allclose(float(full.mix(jnp.asarray(w), p)[0]), 4 * b * wmax**2, rtol=1e-12)
+        # inside the limits the allocation is (2.4)'s exact inverse
         w_in = np.asarray(full.unmix(5.0, jnp.array([0.01, -0.02, 0.001]), p))
         assert 0 < w_in.min() and w_in.max() < wmax**2
-        np.testing.assert_array_equal(np.asarray(full.rotor_command(5.0, jnp.array([0.01, -0.02, 0.001]), p)), w_in)
+        np.testing.assert_allclose(np.asarray(full.rotor_command(5.0, jnp.array([0.01, -0.02, 0.001]), p)), w_in,
+                                   rtol=1e-13)
 
 
 def test_commands_equal_ideal_attitude_shaping():
@@ -153,3 +169,124 @@ def test_full_validation():
         q.simulate(p.replace(inertia=np.array([1e-3, 0.0, 1e-3])), model="full", t_final=0.01, dt=1e-3)
     with pytest.raises(ValueError, match="full"):
         plant.realised_input("full", jnp.ones(3), p)
+
+
+# --- the paper's own case (issue 13, item 3): quavjax/report/full_case.py, benchmarks/full_paper_case.py ---
+
+
+@pytest.fixture(scope="module")
+def paper_facts():
+    from quavjax.report import full_case
+
+    # the paper's case as simulate runs it (t_final = 20, dt = 1e-3), float32 and float64; the
+    # rotor requirement on a 0.1 ms grid (the benchmark uses 0.01 ms: the same numbers to 0.3 %)
+    return full_case.measure(dt_fine=1e-4, t_window=0.2)
+
+
+def test_paper_case_cannot_fly_and_why(paper_facts):
+    """The paper's case diverges on the full model, as on the ideal-attitude model (no attitude
+    dynamics at all): (4.1) as printed turns U_z < 0 into an upward thrust. Floored at U_z >= 0 it
+    stays finite through pitch 90 deg but asks the rotors for ~41x the angular acceleration they
+    can give; the full model, bound by that, does not recover the helix by t = 15 s."""
+    f = paper_facts
+    for d in ("float32", "float64"):
+        pr = f[d]["paper"]["printed"]
+        for model in ("full", "ideal_attitude"):
+            assert pr[model]["blowup_t"] is not None and pr[model]["blowup_t"] < 0.5, (d, model, pr[model])
+            assert not (pr[model]["max_e1_tail"] < 0.5)
+        # the same mechanism: the growth rates of ||e1|| agree to 2 % (about 20.5 1/s)
+        g_full, g_ideal = pr["full"]["e1_growth_rate"], pr["ideal_attitude"]["e1_growth_rate"]
+        assert 15.0 < g_ideal < 30.0 and abs(g_full / g_ideal - 1.0) < 0.02, (g_full, g_ideal)
+        fl = f[d]["paper"]["floored"]
+        assert fl["full"]["finite"], d  # through pitch 90 deg (the Euler-state model: NaN at t = 0.08 s)
+        assert fl["full"]["max_abs_pitch_deg"] > 89.99 and fl["full"]["max_quat_norm_dev"] < 1e-6
+        assert fl["ideal_attitude"]["max_e1_tail"] < 0.06  # instant attitude: tracks
+    req = f["requirement"]
+    assert req["Uz0"] < -50.0 and req["thrust_to_weight0"] > 100.0
+    assert req["rotor_speed_for_u_p0"] > 10.0 * req["hover_rotor_speed"]
+    assert req["max_dir_rate"] > 200.0 and 0.07 < req["max_ratio_t"] < 0.1
+    assert req["max_ratio"] > 30.0 and req["time_over_bound"] > 0.02 and req["turn_deg_while_over"] > 120.0
+
+
+def test_full_tracks_the_paper_helix_from_a_feasible_start(paper_facts):
+    """The paper's gains, helix and (4.1), started 10 cm below the reference: the full model
+    tracks (max ||e1|| over t >= 15 s below 0.5 m, as the ideal-attitude model), float32 and float64
+    agree to float32 precision, ||q|| = 1 to rounding."""
+    f = paper_facts
+    for d in ("float32", "float64"):
+        demo = f[d]["demo"]
+        assert demo["full"]["finite"] and demo["full"]["max_e1_tail"] < 0.5, (d, demo["full"])
+        assert abs(demo["full"]["max_e1_tail"] - demo["ideal_attitude"]["max_e1_tail"]) < 1e-3
+        assert demo["full"]["max_quat_norm_dev"] < (1e-6 if d == "float32" else 1e-9)
+    assert f["demo_float32_vs_float64_max_position_diff"] < 1e-3
+
+
+def test_full_case_report_section(paper_facts, tmp_path):
+    import json
+
+    from quavjax.report import document, full_case
+
+    sec = full_case.section(paper_facts, str(tmp_path))
+    assert sec.key == "full_paper_case" and len(sec.tables) == 2
+    assert "does NOT fly" in sec.verdicts[0] and "tracks" in sec.verdicts[1]
+    req = paper_facts["requirement"]
+    for x in (req["max_ratio"], req["u_p0"], req["Uz0"]):
+        assert full_case._num(x) in sec.text + sec.verdicts[0]
+    json.dumps(document.strict_json(sec.data)[0])
+    md = document.to_markdown([sec], "full")
+    assert "The full model on the paper's case" in md
+
+
+def test_simulate_batch_validates_the_full_model_fields():
+    """simulate_batch checks every Params field against RANGES (full model's included, and the
+    motor_tau >= dt rule with model='full') before it runs: no separate full.check needed."""
+    from quavjax import params as P
+
+    p = _hover_params()
+    with pytest.raises(ValueError, match=r"params_batch\.inertia"):
+        q.simulate_batch(P.broadcast_batch(p.replace(inertia=np.array([1e-3, 0.0, 1e-3])), 2), t_final=0.01,
+                         dt=1e-3, model="full")
+    with pytest.raises(ValueError, match=r"params_batch\.rotor_b"):
+        q.simulate_batch(P.broadcast_batch(p.replace(rotor_b=np.asarray(-1.0)), 2), t_final=0.01, dt=1e-3,
+                         model="full")
+    with pytest.raises(ValueError, match=r"params_batch\.motor_tau"):
+        q.simulate_batch(P.broadcast_batch(p.replace(motor_tau=np.asarray(1e-4)), 2), t_final=0.01, dt=1e-3,
+                         model="full")
+
+
+def test_full_vector_field_derivatives_are_finite_and_the_norm_mode_decays():
+    """What jax.linearize (metrics.GrowthRate) sees: the Jacobian of the closed loop's vector field
+    is finite at a regular state, with the allocation saturated (an inf inside it once made every
+    tangent NaN) and at pitch 90 deg (the floored paper case's start). Along q itself (the norm,
+    which no output reads) the rate is -2 QUAT_GAIN = -20 1/s and nothing else moves."""
+    from jax.flatten_util import ravel_pytree
+
+    from quavjax import sim
+
+    with jax.enable_x64(True):
+        cases = {"regular": (_hover_params(), HOVER, 0.0),
+                 "saturated": (_hover_params(), HOVER, 30.0),
+                 "pitch 90 deg": (q.paper_params().replace(uz_min=np.asarray(0.0)), None, 0.0)}
+        for name, (p, ref, spin) in cases.items():
+            pa = p.as_arrays()
+            setup = sim.make_setup(ref)
+            y0 = sim.initial_state(pa, setup.basis, "scalar", model="full", setup=setup)
+            xs = y0.inner.plant
+            y0 = y0._replace(inner=y0.inner._replace(plant=xs._replace(omega=xs.omega + spin)))
+            f = sim.vector_field(pa, setup, model="full", law="scalar")
+            flat, unravel = ravel_pytree(y0)
+            J = np.asarray(jax.jacfwd(lambda x: ravel_pytree(f(jnp.asarray(0.0), unravel(x)))[0])(flat))
+            assert np.all(np.isfinite(J)), name
+            if name == "saturated":
+                act = full.realise(sim.signals_and_rate(0.0, y0, pa, setup, model="full", law="scalar")[0].U,
+                                   y0.inner.plant, pa)[0]
+                assert np.min(np.asarray(act.w)) == 0.0  # the allocation is at a rotor limit here
+            # the tangent along q (the radial direction of the quaternion)
+            dq = jax.tree.map(jnp.zeros_like, y0)
+            dq = dq._replace(inner=dq.inner._replace(plant=dq.inner.plant._replace(q=y0.inner.plant.q)))
+            d = unravel(J @ ravel_pytree(dq)[0])
+            qq = np.asarray(y0.inner.plant.q)
+            np.testing.assert_allclose(float(qq @ np.asarray(d.inner.plant.q)), -2.0 * full.QUAT_GAIN, rtol=1e-9)
+            rest = [np.asarray(a) for a in (d.p, d.v, d.adapt, d.inner.plant.omega, d.inner.plant.psi_a,
+                                            d.inner.plant.cmd, d.inner.plant.cmd_rate, d.inner.plant.rotor)]
+            assert max(float(np.max(np.abs(a))) for a in rest) < 1e-9, name
