@@ -34,7 +34,10 @@ def choices_in_force(params, *, model, law, reference, basis, dt, t_final) -> li
         + {
             "intermediary": "(the plant driven by U directly, as the proof assumes).",
             "ideal_attitude": "(attitude from (4.1), realised force R(Θ)e3·u_p: differs from U when Uz ≤ 0).",
-            "full": "(attitude dynamics with the appendix's adaptive NN attitude loop and rotor mixing).",
+            "full": "(attitude dynamics with the appendix's adaptive NN attitude loop and rotor mixing; "
+                    "attitude state a unit quaternion, normalised on read, its norm held by λ_q = 10 1/s; "
+                    "(5.5)-(5.8) read the ZYX Euler triple nearest the command; at the rotor limits the "
+                    "thrust is kept and the roll-pitch, then the yaw torque scaled).",
         }.get(model, ""),
         f"Adaptive law: {law}"
         + (" (the paper's scalar ψ̂, (3.14)-(3.15))." if law == "scalar" else
