@@ -380,6 +380,20 @@ def _run_mc(ctx: Context):
 
 
 @analysis(
+    "full_case",
+    needs=("quavjax.report.full_case:measure", "quavjax.report.full_case:section"),
+    description="the paper's own case (its parameters, whatever params.* and model= say) on the full "
+                "quadrotor model: does it fly, and if not, why, with numbers; and from a feasible start",
+)
+def _full_case(ctx: Context) -> Output:
+    from quavjax.report import full_case
+
+    facts = full_case.measure()  # the paper's parameters: its text speaks of the paper's case
+    sec = _section_or_fail(full_case, facts, ctx.outdir, "full_case")
+    return Output(sec, summary=facts)
+
+
+@analysis(
     "robustness",
     needs=("quavjax.mc:sample", "quavjax.mc:simulate_batch", "quavjax.mc:summary", "quavjax.mc.spec:UncertaintySpec",
            "quavjax.report.mc:section"),
