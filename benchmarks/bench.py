@@ -670,15 +670,20 @@ def machine():
         info["jax"] = jax.__version__
     except Exception:
         pass
+    info["cpu"] = cpu_model()
+    return info
+
+
+def cpu_model():
+    """The CPU's model name from /proc/cpuinfo (None where there is none)."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith("model name"):
-                    info["cpu"] = line.split(":", 1)[1].strip()
-                    break
+                    return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return info
+    return None
 
 
 def render(rows, answers, quick, stamp, ans):

@@ -553,14 +553,11 @@ def machine_info(probe):
     m = dict(probe)
     m.update({"python": platform.python_version(), "host": platform.platform(), "cpus": os.cpu_count(),
               "nvidia_smi": _nvidia_smi()})
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    m["cpu"] = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from bench import cpu_model  # bench.py imports nothing heavy at module level
+
+    cpu = cpu_model()
+    if cpu:
+        m["cpu"] = cpu
     return m
 
 

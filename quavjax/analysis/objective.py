@@ -423,8 +423,9 @@ def box_values(z, lo, hi, base, ctx, weights, index, *, layout, cfg):
 
 
 def evaluate_unit(z, box: Box, base: Params, ctx: Context, weights: CostWeights, cfg: SimConfig, metric: str,
-                  chunk: int = 1024) -> np.ndarray:
-    """Metric values (n,) for unit-cube points z (n, d), in fixed-size chunks (one compile)."""
+                  chunk: int = 1024, bar=None) -> np.ndarray:
+    """Metric values (n,) for unit-cube points z (n, d), in fixed-size chunks (one compile);
+    bar: an optional quavjax.mc.progress.Progress fed after each chunk."""
     z = np.asarray(z)
     n, d = z.shape
     dtype = jnp.result_type(float)
@@ -439,4 +440,6 @@ def evaluate_unit(z, box: Box, base: Params, ctx: Context, weights: CostWeights,
             zc = np.concatenate([zc, np.full((pad, d), 0.5)])
         v = box_values(jnp.asarray(zc, dtype), lo, hi, base, ctx, weights, idx, layout=box.layout, cfg=cfg)
         out.append(np.asarray(v)[: chunk - pad])
+        if bar is not None:
+            (bar.warm if s == 0 else bar.update)(chunk - pad)
     return np.concatenate(out)

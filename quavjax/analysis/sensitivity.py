@@ -278,24 +278,6 @@ def local_sensitivity(base: Params, ctx, cfg, metric: str, weights, fields=None)
     return LocalSensitivity(tuple(names), nom, der, el, value)
 
 
-def _evaluate_chunks(z, bx, base, ctx, w, cfg, metric, chunk, bar):
-    """objective.evaluate_unit(z, ..., chunk=chunk) one chunk at a time, bar fed after each:
-    every call hands evaluate_unit exactly the padded chunk it would build itself (same size,
-    same padding rows), so the values are its own, bit for bit."""
-    z = np.asarray(z)
-    m, d = z.shape
-    c = max(1, min(chunk, m))
-    out = []
-    for s in range(0, m, c):
-        zc = z[s:s + c]
-        pad = c - zc.shape[0]
-        if pad:
-            zc = np.concatenate([zc, np.full((pad, d), 0.5)])
-        out.append(ob.evaluate_unit(zc, bx, base, ctx, w, cfg, metric, chunk=c)[: c - pad])
-        (bar.warm if s == 0 else bar.update)(c - pad)
-    return np.concatenate(out)
-
-
 def run_sensitivity(
     params: Optional[Params] = None,
     *,
@@ -359,7 +341,7 @@ def run_sensitivity(
 
     def fun(z):
         with make_progress(progress, len(z), label="sensitivity", unit="samples") as bar:
-            return _evaluate_chunks(z, bx, base, ctx, w, cfg, metric, chunk, bar)
+            return ob.evaluate_unit(z, bx, base, ctx, w, cfg, metric, chunk=chunk, bar=bar)
 
     sob = sobol_indices(fun, bx.dim, n, groups=[g for _, g in groups], names=[g for g, _ in groups],
                         seed=seed, n_boot=n_boot, conf=conf, replicates=replicates, interval=interval)
