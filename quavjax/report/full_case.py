@@ -157,27 +157,21 @@ def measure(*, t_final: float = 20.0, dt: float = 1e-3, dtypes=("float32", "floa
                           "blowup": BLOWUP, "dtypes": list(dtypes), "demo": DEMO}}
     for dtype in dtypes:
         with jax.enable_x64(dtype == "float64"):
-            np_tr = lambda tr: jax.tree.map(np.asarray, tr)  # noqa: E731
-            paper = {}
-            for name, p in (("printed", base), ("floored", base.replace(uz_min=np.asarray(0.0)))):
-                runs = {}
+            def runs_of(p):
+                """Facts of p on the full and ideal-attitude models, and the full model's trace."""
+                runs, tr_full = {}, None
                 for model in ("full", "ideal_attitude"):
-                    tr = np_tr(simulate(p, model=model, **kw))
+                    tr = jax.tree.map(np.asarray, simulate(p, model=model, **kw))
                     f = _run_facts(tr, p, model)
                     if model == "full":
                         f.update(_full_extras(tr, p))
+                        tr_full = tr
                     runs[model] = f
-                paper[name] = runs
-            demo_p = base.replace(**{k: np.asarray(v) for k, v in DEMO.items()})
-            demo = {}
-            for model in ("full", "ideal_attitude"):
-                tr = np_tr(simulate(demo_p, model=model, **kw))
-                f = _run_facts(tr, demo_p, model)
-                if model == "full":
-                    f.update(_full_extras(tr, demo_p))
-                    demo["e1_tail_trace"] = tr  # compared below, then dropped
-                demo[model] = f
-            tr_full = demo.pop("e1_tail_trace")
+                return runs, tr_full
+
+            paper = {name: runs_of(p)[0]
+                     for name, p in (("printed", base), ("floored", base.replace(uz_min=np.asarray(0.0))))}
+            demo, tr_full = runs_of(base.replace(**{k: np.asarray(v) for k, v in DEMO.items()}))
             facts[dtype] = {"paper": paper, "demo": demo, "_demo_trace": tr_full}
     if "float32" in facts and "float64" in facts:
         a = np.asarray(facts["float32"]["_demo_trace"].p, np.float64)
