@@ -40,13 +40,21 @@ Measurement delay [choice: second-order Pade approximant of exp(-s delay) on p a
 states per channel]: a x'' + (delay/2) x' + x = u with a = delay^2/12, measurement
 y = u - delay x'; x(0) = u(0), x'(0) = 0. Poles (-3 +- i sqrt 3)/delay: RK4 needs
 delay >= 2 dt (checked). Noise is added after the delay. The attitude sensors have no delay.
+
+Cost [issue 14]: ``gust`` and ``unit_noise`` compute these definitions from t, and that is what
+``simulate``, the adaptive (dopri5) loop and the analyses use. The Monte Carlo RK4 loop
+(quavjax.mc.engine) instead computes the disturbance once per step for its three RK4 times
+(a Frame, carried in its scan) from per-run constants: gust phases advanced by a rotation,
+re-anchored to t every GUST_ANCHOR steps; noise samples hashed once per sensor instant and
+kept in a window; the Pade gains once. The same values to rounding, still a function of the
+seed and of t only (not of dt, chunk or block layout); see "the time loop's fast path" below.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -204,9 +212,10 @@ def normals(seed, stream: int, index, n: int, dtype):
     (mean 0, variance 1, bounded at +-6; no transcendental functions, so cheap per stage)."""
     # normal c uses counters c, c + MAX_CHANNELS, ..., so channel c is the same for any n
     h = _hashes(seed, stream, index, np.arange(6)[:, None] * MAX_CHANNELS + np.arange(n)[None, :])
-    lo = (h & jnp.uint32(0xFFFF)).astype(dtype)
-    hi = (h >> 16).astype(dtype)
-    total = jnp.sum(lo, axis=0) + jnp.sum(hi, axis=0)  # 12 integers in [0, 65535]
+    # the 12 integers in [0, 65535] summed as integers (exact, < 2**20) and converted once: the
+    # same value as summing them as floats (every partial sum is an integer below 2**24)
+    halves = (h & jnp.uint32(0xFFFF)) + (h >> 16)
+    total = (halves[0] + halves[1] + halves[2] + halves[3] + halves[4] + halves[5]).astype(dtype)
     return (total + 6.0) * (1.0 / 65536.0) - 6.0
 
 
@@ -220,10 +229,13 @@ def gust_components(params, n: int):
     return A, w, (2.0 * math.pi) * u[0]
 
 
-def gust(t, params, spec: Spec):
-    """Gust acceleration (3,) at time t [m/s^2]; zeros when spec.n_gust == 0."""
+def gust(t, params, spec: Spec, stage=None):
+    """Gust acceleration (3,) at time t [m/s^2]; zeros when spec.n_gust == 0. stage: the
+    disturbance at t (a Stage of the time loop's fast path, below), or None: computed from t."""
     if not spec.n_gust:
         return jnp.zeros(3, jnp.asarray(params.gust_omega).dtype)
+    if stage is not None:
+        return stage.gust
     A, w, phi = gust_components(params, spec.n_gust)
     return jnp.sum(A * jnp.sin(w * t + phi), axis=-1)
 
@@ -245,28 +257,255 @@ def init_sensor(params) -> Sensor:
     return Sensor(u, jnp.zeros_like(u))
 
 
-def _pade(u, s: Sensor, delay):
-    """(delayed measurement y, d Sensor/dt) of the (2,2) Pade delay; y = u when delay = 0."""
+def _pade_gains(delay):
+    """(12 / delay^2, 6 / delay), both 0 when delay = 0: the (2,2) Pade equation's gains."""
     on = delay > 0
     inv = jnp.where(on, 1.0 / jnp.where(on, delay, 1.0), 0.0)
-    ddx = 12.0 * inv * inv * (u - s.x) - 6.0 * inv * s.dx
-    y = jnp.where(on, u - delay * s.dx, u)
+    return 12.0 * inv * inv, 6.0 * inv
+
+
+def _pade(u, s: Sensor, delay, gains=None):
+    """(delayed measurement y, d Sensor/dt) of the (2,2) Pade delay; y = u when delay = 0.
+    gains: _pade_gains(delay) when the caller has them (computed once per run)."""
+    a, b = _pade_gains(delay) if gains is None else gains
+    ddx = a * (u - s.x) - b * s.dx
+    y = jnp.where(delay > 0, u - delay * s.dx, u)
     return y, Sensor(s.dx, ddx)
 
 
-def measure(t, p, v, sensor, params, spec: Spec, *, attitude: bool = False):
+def measure(t, p, v, sensor, params, spec: Spec, *, attitude: bool = False, stage=None):
     """What the controllers read: (p_m, v_m, att_noise (6,) or None, d sensor/dt).
 
-    attitude=True (full model): also att_noise = [noise on eta1 (3), on Omega (3)]."""
+    attitude=True (full model): also att_noise = [noise on eta1 (3), on Omega (3)].
+    stage: the disturbance at t (a Stage of the time loop's fast path, below), or None: every
+    value computed from t."""
     dsensor = sensor
     if spec.delay:
-        y, dsensor = _pade(jnp.concatenate([p, v]), sensor, params.delay)
+        gains = None if stage is None else stage.pade
+        y, dsensor = _pade(jnp.concatenate([p, v]), sensor, params.delay, gains)
         p, v = y[:3], y[3:]
     att_noise = None
     if spec.noise:
-        z = unit_noise(t, params, 12 if attitude else 6)
-        p = p + params.noise_p * z[0:3]
-        v = v + params.noise_v * z[3:6]
+        n_p, n_v, n_att = _scaled_noise(unit_noise(t, params, 12 if attitude else 6), params) if stage is None \
+            else stage.noise
+        p = p + n_p
+        v = v + n_v
         if attitude:
-            att_noise = jnp.concatenate([params.noise_att * z[6:9], params.noise_rate * z[9:12]])
+            att_noise = n_att
     return p, v, att_noise, dsensor
+
+
+def _scaled_noise(z, params):
+    """The measurement noise from unit noise z: (on p (3), on v (3), on [eta1, Omega] (6) or ())."""
+    att = jnp.concatenate([params.noise_att * z[6:9], params.noise_rate * z[9:12]]) if z.shape[-1] == 12 else ()
+    return params.noise_p * z[0:3], params.noise_v * z[3:6], att
+
+
+# --- the time loop's fast path: per-run constants, a carry between steps, one frame per step ----
+#
+# A fixed-step RK4 loop (quavjax.mc.engine) evaluates the vector field at t_k, t_k + dt/2 (twice)
+# and t_k + dt. ``prepare`` computes once per run what does not depend on t (the gust sinusoids'
+# amplitudes, frequencies, phases and their rotations by dt/2 and dt, the Pade gains). The
+# carry holds the Frame of the current step (the disturbance at its three RK4 times) and what the
+# next frame is made from; ``advance`` returns the current frame and computes the next one. (The
+# frame is carried, not recomputed where it is used: XLA CPU would fuse its arithmetic into each
+# RK4 stage that reads it.) Each stage gets its row as a Stage (``stage``, ``later_stages``),
+# chosen when the loop is traced: a select by stage time at run time made the noisy loop 2x
+# slower on XLA CPU. The values are the definitions above (``gust``, ``unit_noise`` from t) to
+# rounding: a function of the seed and of t only, not of dt, of the step count, of the chunk or
+# block layout.
+#
+# Gusts: every sinusoid is carried as its phasor (A sin theta, A cos theta), theta = w t + phi,
+# and rotated by w dt per step (two products and a sum per component); the value at t_k + dt/2
+# is the phasor rotated by w dt/2. Every GUST_ANCHOR steps the phasor is recomputed from t
+# (A sin, A cos of w t_k + phi, as ``gust`` computes it), so rounding cannot accumulate: between
+# anchors the carried phasor moves off the exact one by at most about 5 u A per step (u the unit
+# roundoff, 2**-24 in float32, 2**-53 in float64: c = cos(w dt), s = sin(w dt) rounded to u, and
+# the two products and the sum of each rotation), so by < 5 GUST_ANCHOR u A: 2e-5 A (float32),
+# 4e-14 A (float64), the order of ``gust``'s own rounding of its argument, |w t + phi| u A, a few
+# seconds into a run. A gust component is off by at most that times its sum(A) = gust_std
+# sqrt(2 n) (tests/test_disturbance.py checks the bound, float32 and float64, against a NumPy
+# reference of the definition).
+#
+# Noise: the window (z_J, z_J+1, z_J+2) of sensor samples, J = floor(t_k / noise_period), is
+# carried; it moves only when t_k passes a sensor instant, and then hashes one new sample
+# (under vmap: for the whole block, at the steps where some sample of the block passes one;
+# when they share a noise period, once per sensor period; with periods spread over the block,
+# at nearly every step, still one sample instead of the two that ``unit_noise`` hashes at each
+# of the four stages). The noise values are also scaled (noise_p z, ...) once per
+# step, not per stage. A stage at t in [t_k, t_k + dt]
+# reads z_j, z_j+1 (j = floor(t / noise_period)) from the window with the interpolation of
+# ``unit_noise``, the same arithmetic. That needs noise_period >= dt (then j <= J + 1, or J + 2
+# by rounding right at an instant, where the weight of the sample beyond the window is a
+# rounding error); a sample with a shorter period gets its stage values from ``unit_noise``
+# itself (computed only at the steps where its block holds such a sample).
+
+GUST_ANCHOR = 64  # steps between exact recomputations of the gust phases
+
+
+class Prep(NamedTuple):
+    """Per-run constants of the fast path (() where the part is off)."""
+
+    gust: tuple  # (A, w, phi, cos(w dt/2), sin(w dt/2), cos(w dt), sin(w dt)), each (3, n)
+    noise: tuple  # (noise_period, noise_period >= dt)
+    pade: tuple  # _pade_gains(delay)
+
+
+class Frame(NamedTuple):
+    """One step's disturbance: values at t_k, t_k + dt/2, t_k + dt (rows 0, 1, 2)."""
+
+    gust: tuple  # three (3,): the gust at each time, or ()
+    noise: tuple  # three (noise on p, on v, on the attitude sensors or ()) (_scaled_noise), or ()
+    pade: tuple  # the Pade gains, or ()
+
+
+class Stage(NamedTuple):
+    """The disturbance at one RK4 stage time (what ``gust`` and ``measure`` read)."""
+
+    gust: Any  # (3,) or ()
+    noise: Any  # (noise on p (3), on v (3), on [eta1, Omega] (6) or ()), or ()
+    pade: Any  # the Pade gains, or ()
+
+
+class Carry(NamedTuple):
+    """Carried from step k to step k + 1 (sim-independent: not part of the ODE state)."""
+
+    frame: Frame  # step k's frame
+    gust: tuple  # phasors (A sin theta, A cos theta) at t_k + dt, each (3, n), or ()
+    noise: tuple  # (J int32, (z_J, z_J+1, z_J+2) each (channels,)): the window of step k, or ()
+
+
+STAGE_ROWS = (0, 1, 1, 2)  # RK4's stages k1..k4 are at t_k, t_k + dt/2, t_k + dt/2, t_k + dt
+
+
+def stage(frame, i: int):
+    """The Stage of RK4 stage i (0..3) of the step of ``frame``; None when frame is None."""
+    if frame is None:
+        return None
+    r = STAGE_ROWS[i]
+    return Stage(*(x[r] if x else () for x in (frame.gust, frame.noise)), frame.pade)
+
+
+def later_stages(f, frame):
+    """f(t, y, stage) as the f(t, y) of integrate.rk4_increment(..., k1=k1): its calls are the
+    stages k2, k3, k4 in this order (each needs the previous one's result), so the i-th call
+    gets stage(frame, i + 1). More calls than three raise (the stage would be unknown)."""
+    if frame is None:
+        return lambda t, y: f(t, y, None)
+    calls = iter((1, 2, 3))
+
+    def g(t, y):
+        i = next(calls, None)
+        if i is None:
+            raise RuntimeError("later_stages: called more than three times (RK4 has stages k2, k3, k4)")
+        return f(t, y, stage(frame, i))
+
+    return g
+
+
+def _channels(model: str) -> int:
+    return 12 if model == "full" else 6
+
+
+def prepare(params, spec, dt: float):
+    """The per-run constants of the fast path (Prep), or None when no disturbance is compiled in."""
+    if spec is None:
+        return None
+    gust_p, noise_p, pade_p = (), (), ()
+    if spec.n_gust:
+        A, w, phi = gust_components(params, spec.n_gust)
+        half, whole = w * (0.5 * dt), w * dt
+        gust_p = (A, w, phi, jnp.cos(half), jnp.sin(half), jnp.cos(whole), jnp.sin(whole))
+    if spec.noise:
+        noise_p = (params.noise_period, params.noise_period >= dt)
+    if spec.delay:
+        pade_p = _pade_gains(params.delay)
+    return Prep(gust_p, noise_p, pade_p)
+
+
+def _sum_last(x):
+    """Sum over the last axis, written out (stays in one fusion on XLA CPU)."""
+    total = x[..., 0]
+    for i in range(1, x.shape[-1]):
+        total = total + x[..., i]
+    return total
+
+
+def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
+    """(Frame of step k, gust phasors at t_k + dt, the noise window of step k). gust_in: the
+    phasors at t_k and their gust (recomputed from t_k when k % GUST_ANCHOR == 0, or always with
+    anchor=True); noise_in: the window of step k - 1 (moved here to J = floor(t_k / noise_period))."""
+    dtype = jnp.asarray(params.gust_omega).dtype
+    t = jnp.asarray(k).astype(dtype) * dt  # the times RK4 evaluates at (integrate.rk4_increment)
+    times = (t, t + 0.5 * dt, t + dt)
+    gust_rows, noise_rows, gust_out, noise_out = (), (), (), ()
+    if prep.gust:
+        A, w, phi, ch, sh, c1, s1 = prep.gust
+
+        def exact():  # the phasors A sin(theta), A cos(theta), theta = w t + phi as ``gust`` has it
+            theta = w * t + phi
+            P, Q = A * jnp.sin(theta), A * jnp.cos(theta)
+            return P, Q, _sum_last(P)
+
+        # the gust at t_k is the previous step's gust at t_{k-1} + dt (the same phasors) between anchors
+        P, Q, g0 = exact() if anchor else jax.lax.cond(k % GUST_ANCHOR == 0, exact, lambda: tuple(gust_in))
+        P1, Q1 = P * c1 + Q * s1, Q * c1 - P * s1  # rotated by w dt
+        gust_rows = (g0, _sum_last(P * ch + Q * sh), _sum_last(P1))
+        gust_out = (P1, Q1)
+    if prep.noise:
+        period, fast = prep.noise
+        J, W = noise_in
+        channels = W[0].shape[-1]
+        j0 = jnp.floor(t / period).astype(jnp.int32)
+
+        def move(st):  # the window one sensor instant on (or a jump): one new sample
+            _, base, win = st
+            base = jnp.maximum(base + 1, j0 - 2)
+            new = normals(params.dist_seed, STREAM_NOISE, base + 2, channels, dtype)
+            return (fast & (base < j0), base, (win[1], win[2], new))
+
+        _, J, W = jax.lax.while_loop(lambda st: st[0], move, (fast & (J < j0), J, W))
+
+        def from_window(tt):  # unit_noise(tt) read from the window (the same interpolation)
+            s = tt / period
+            j = jnp.floor(s)
+            f = s - j
+            i = j.astype(jnp.int32) - J  # 0 or 1; 2 only by rounding at a sensor instant
+            up = i >= 1
+            f = jnp.where(i >= 2, f + 1.0, f)
+            return (1.0 - f) * jnp.where(up, W[1], W[0]) + f * jnp.where(up, W[2], W[1])
+
+        def direct(st):  # noise_period < dt: unit_noise itself
+            # the times pass through the loop's flag: loop-invariant, XLA would hoist this out of
+            # the loop and compute it at every step
+            ts = [jnp.where(st[0], tt, t) for tt in times]
+            return (jnp.zeros_like(st[0]), tuple(unit_noise(tt, params, channels) for tt in ts))
+
+        rows = tuple(from_window(tt) for tt in times)
+        _, rows = jax.lax.while_loop(lambda st: st[0], direct, (~fast, rows))
+        noise_rows = tuple(_scaled_noise(z, params) for z in rows)
+        noise_out = (J, W)
+    return Frame(gust_rows, noise_rows, prep.pade), gust_out, noise_out
+
+
+def init_carry(prep, params, k, dt: float, *, model: str = "intermediary"):
+    """The carry of step k (an integer; t_k = k dt), or () when prep is None. model: which
+    sensors are noisy (the full model's attitude sensors too)."""
+    if prep is None:
+        return ()
+    dtype = jnp.asarray(params.gust_omega).dtype
+    noise_in = ()
+    if prep.noise:
+        J = jnp.floor(jnp.asarray(k).astype(dtype) * dt / prep.noise[0]).astype(jnp.int32)
+        noise_in = (J, tuple(normals(params.dist_seed, STREAM_NOISE, J + i, _channels(model), dtype) for i in range(3)))
+    return Carry(*_frame(prep, params, k, dt, (), noise_in, anchor=True))
+
+
+def advance(prep, carry, k, params, dt: float):
+    """(Frame of step k, carry of step k + 1); (None, carry) when prep is None. k: the step
+    index (int32; unbatched in the Monte Carlo loop, so the gust anchor is a real branch)."""
+    if prep is None:
+        return None, carry
+    # the gust at t_{k+1} is this frame's at t_k + dt (the same phasors), unless re-anchored
+    gust_in = carry.gust + (carry.frame.gust[2],) if carry.gust else ()
+    return carry.frame, Carry(*_frame(prep, params, k + 1, dt, gust_in, carry.noise, anchor=False))

@@ -86,15 +86,17 @@ def initial_state(params: Params, basis: rbf.Basis, law: str, *, model: str = "i
     return y._replace(inner=Inner(plant_x, dist_mod.init_sensor(params) if delay else ()))
 
 
-def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, law: str):
-    """(Signals, dy/dt) at time t: one place for the closed-loop equations."""
+def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, law: str, stage=None):
+    """(Signals, dy/dt) at time t: one place for the closed-loop equations. stage: the
+    disturbance at t when the caller has it (disturbance.Stage: the Monte Carlo loop), else None."""
     ref_t = setup.reference(t)
     err = controller.errors(y.p, y.v, ref_t, params)  # true errors: e1, e2, L2 are reported from these
     dist, inner = setup.disturbance, y.inner
     plant_x, sensor = (inner.plant, inner.sensor) if isinstance(inner, Inner) else ((), ())
     err_c, att_noise, dsensor = err, None, sensor  # err_c: what the controller reads
     if dist is not None:
-        p_m, v_m, att_noise, dsensor = dist_mod.measure(t, y.p, y.v, sensor, params, dist, attitude=model in full.MODELS)
+        p_m, v_m, att_noise, dsensor = dist_mod.measure(t, y.p, y.v, sensor, params, dist, attitude=model in full.MODELS,
+                                                        stage=stage)
         err_c = controller.errors(p_m, v_m, ref_t, params)
     U, dadapt, S, nn = controller.control(law, params, setup.basis, err_c, y.adapt)
     if model in full.MODELS:
@@ -108,7 +110,7 @@ def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, l
         dplant = plant_x
     dv = plant.accel(y.v, a_in, params)
     if dist is not None and dist.n_gust:
-        dv = dv + dist_mod.gust(t, params, dist)  # gusts on top of the constant wind
+        dv = dv + dist_mod.gust(t, params, dist, stage)  # gusts on top of the constant wind
     if law == "scalar":
         adapt_err_sq = (y.adapt - setup.psi_star) ** 2
     else:

@@ -155,3 +155,201 @@ def test_validation():
     np.testing.assert_array_equal(np.asarray(a.p), np.asarray(q.simulate(p, **KW).p))
     assert full.MODELS == ("full",)
 
+
+
+# --- the Monte Carlo loop's fast path (issue 14): per-step frames agree with the definitions ----
+#
+# A reference of the definitions, written from the module docstring's equations in NumPy
+# (float64, integer hashing in Python ints): lowbias32, 24-bit uniforms, the gust sinusoids,
+# Irwin-Hall normals and the linear interpolation of the sensor samples.
+
+_M32 = 0xFFFFFFFF
+_GOLD = 0x9E3779B9
+
+
+def _ref_mix(x):
+    x = np.asarray(x, dtype=np.uint64) & _M32
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & _M32
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & _M32
+    return x ^ (x >> 16)
+
+
+def _ref_hash(seed, stream, index, counter):
+    h = _ref_mix(np.uint64(seed) ^ _ref_mix(stream * _GOLD % 2**32))
+    h = _ref_mix(h ^ _ref_mix((np.asarray(index, np.uint64) + _GOLD) & _M32))
+    return _ref_mix((h + np.asarray(counter, np.uint64) * _GOLD) & _M32)
+
+
+def _ref_gust(t, seed, std, omega, n=8):
+    """(len(t), 3): g_a(t) = sum_k A_a sin(w_ak t + phi_ak) and sum_k A_a per axis."""
+    u = ((_ref_hash(seed, 1, 0, np.arange(6 * n)) >> 8).astype(float) + 0.5) / 2**24
+    u1, u2 = u.reshape(2, 3, n)
+    A = np.asarray(std)[:, None] * np.sqrt(2.0 / n) * np.ones(n)
+    uf = 0.95 * u2
+    w, phi = omega * uf / (1.0 - uf), 2.0 * np.pi * u1
+    g = np.sum(A[None] * np.sin(w[None] * np.asarray(t)[:, None, None] + phi[None]), axis=-1)
+    return g, A.sum(-1), np.max(np.abs(w)) * np.max(np.abs(t)) + 2 * np.pi
+
+
+def _ref_normals(seed, j, channels):
+    """(len(j), channels) Irwin-Hall normals z_j: 12 16-bit halves of 6 hashes per channel."""
+    j = np.asarray(j)[:, None, None]
+    h = _ref_hash(seed, 2, j, np.arange(6)[None, :, None] * 12 + np.arange(channels)[None, None, :])
+    return (np.sum((h & 0xFFFF) + (h >> 16), axis=1).astype(float) + 6.0) / 65536.0 - 6.0
+
+
+def _ref_unit_noise(t, seed, period, channels):
+    s = np.asarray(t) / period
+    j = np.floor(s)
+    f = (s - j)[:, None]
+    return (1.0 - f) * _ref_normals(seed, j, channels) + f * _ref_normals(seed, j + 1, channels)
+
+
+def _fast_frames(pb, dt, n_steps, model="intermediary"):
+    """The frames of steps 0..n_steps-1 as the Monte Carlo loop makes them: per-run constants,
+    the carry, one advance per step (vmap over the batch, the step index unbatched)."""
+    spec = D.Spec()
+
+    def one(p):
+        prep = D.prepare(p, spec, dt)
+        c0 = D.init_carry(prep, p, jnp.zeros((), jnp.int32), dt, model=model)
+
+        def body(c, k):
+            fr, c = D.advance(prep, c, k, p, dt)
+            return c, fr
+
+        return jax.lax.scan(body, c0, jnp.arange(n_steps, dtype=jnp.int32))[1]
+
+    return jax.jit(jax.vmap(one))(pb)
+
+
+def _mixed_batch(n_rep=1):
+    """Seeds, gust sizes and corner frequencies, noise periods above, at and below dt = 1e-3."""
+    periods = [0.02, 0.001, 0.0137, 0.0007, 0.005, 0.003, 0.0004, 0.05]
+    n = len(periods) * n_rep
+    return P.broadcast_batch(q.paper_params(), n).replace(
+        gust_std=jnp.asarray(np.tile([[0.5, 0.3, 0.2], [2.0, 1.0, 0.1]], (n // 2, 1))),
+        gust_omega=jnp.asarray(np.resize([1.0, 5.0, 20.0, 0.3], n)),
+        noise_p=jnp.ones((n, 3)), noise_v=jnp.ones((n, 3)), noise_att=jnp.ones((n, 3)), noise_rate=jnp.ones((n, 3)),
+        noise_period=jnp.asarray(np.resize(periods, n)), delay=jnp.full(n, 0.02),
+        dist_seed=jnp.asarray(D.run_seeds(n, offset=100)))
+
+
+@pytest.mark.parametrize("x64", [True, False])
+def test_fast_path_frames_agree_with_the_definitions(x64):
+    """Gust and noise at the three RK4 times of every step, sample by sample, against the
+    NumPy reference. Gusts within the docstring's bound on the rotation recurrence (5
+    GUST_ANCHOR u per sinusoid, plus the argument rounding |w t| u of the definition itself),
+    relative to sum(A): in float64 < 1e-12. Noise to the rounding of the interpolation: its
+    weight f = s - floor(s), s = t / noise_period, is known to ulp(s), times a slope |z_j+1 - z_j|
+    <= 12 (XLA may divide by a reciprocal: the definition as compiled moves by as much), plus a
+    few ulps of |z| <= 6: in float64 < 1e-14 (6 + s) for every period, below, at and above dt."""
+    dt, n_steps, model = 1e-3, 3000, "full"
+    with jax.enable_x64(x64):
+        pb = _mixed_batch()
+        fr = jax.tree.map(np.asarray, _fast_frames(pb, dt, n_steps, model))
+        dtype = np.asarray(fr.gust[0]).dtype
+    u = np.finfo(dtype).eps / 2
+    k = np.arange(n_steps) * dt
+    times = (k, k + 0.5 * dt, k + dt)
+    host = {f: np.asarray(getattr(pb, f), float) for f in ("gust_std", "gust_omega", "noise_period", "dist_seed")}
+    worst_g = worst_z = 0.0
+    for i in range(len(host["dist_seed"])):
+        seed = int(host["dist_seed"][i])
+        for r, tt in enumerate(times):
+            g_ref, sum_a, theta = _ref_gust(tt, seed, host["gust_std"][i], host["gust_omega"][i])
+            err = np.max(np.abs(fr.gust[r][i] - g_ref) / sum_a)
+            assert err <= (5 * D.GUST_ANCHOR + 2 * theta + 8) * u, (i, r, err)
+            worst_g = max(worst_g, err)
+            z_ref = _ref_unit_noise(tt, seed, host["noise_period"][i], 12)
+            n_p, n_v, n_att = (a[i] for a in fr.noise[r])
+            z = np.concatenate([n_p, n_v, n_att], axis=-1)  # noise_* = 1: the unit noise itself
+            err_z = np.max(np.abs(z - z_ref))
+            scale = 6 + np.max(tt) / host["noise_period"][i]
+            assert err_z <= 24 * u * scale + 48 * u, (i, r, err_z)
+            worst_z = max(worst_z, err_z / scale)
+    if x64:
+        assert worst_g <= 1e-12 and worst_z <= 1e-14, (worst_g, worst_z)
+
+
+def test_fast_path_frames_do_not_depend_on_dt():
+    """The same seed gives the same gust and noise at the same physical times for dt and dt/2
+    (steps k of dt and 2k of dt/2, all three RK4 times of dt's step)."""
+    with jax.enable_x64(True):
+        pb = _mixed_batch()
+        a = jax.tree.map(np.asarray, _fast_frames(pb, 1e-3, 1500))
+        b = jax.tree.map(np.asarray, _fast_frames(pb, 5e-4, 3000))
+    # t_k, t_k + dt/2, t_k + dt of dt are t_2k, t_2k+1 and t_2k+2 of dt/2
+    pairs = [(a.gust[0], b.gust[0][:, 0::2]), (a.gust[1], b.gust[0][:, 1::2]), (a.gust[2], b.gust[2][:, 1::2])]
+    for r, (x, y) in enumerate(pairs):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12 * np.max(np.abs(x)), err_msg=f"gust row {r}")
+    for part in range(2):  # noise on p, on v
+        pairs = [(a.noise[0][part], b.noise[0][part][:, 0::2]), (a.noise[1][part], b.noise[0][part][:, 1::2]),
+                 (a.noise[2][part], b.noise[2][part][:, 1::2])]
+        for r, (x, y) in enumerate(pairs):
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-12, err_msg=f"noise {part} row {r}")
+
+
+def test_later_stages_gives_rk4_its_rows_and_refuses_a_fourth_call():
+    fr = D.Frame((jnp.zeros(3), jnp.ones(3), 2 * jnp.ones(3)), (), ())
+    seen = []
+    g = D.later_stages(lambda t, y, st: seen.append(float(st.gust[0])) or y, fr)
+    integrate.rk4_increment(g, 0.0, jnp.zeros(()), 0.1, k1=jnp.zeros(()))
+    assert seen == [1.0, 1.0, 2.0]  # k2, k3 at t + dt/2, k4 at t + dt
+    with pytest.raises(RuntimeError, match="three"):
+        g(0.0, 0.0)
+    assert D.stage(fr, 0).gust is fr.gust[0] and D.stage(None, 0) is None
+
+
+def _disturbed_batch(n):
+    """Gusts, noise (periods above and below dt) and delay in one batch, gains scattered."""
+    rng = np.random.default_rng(3)
+    b = P.broadcast_batch(q.paper_params(), n)
+    return b.replace(kappa1=jnp.asarray(rng.uniform(1.0, 8.0, n)), kappa2=jnp.asarray(rng.uniform(2.0, 10.0, n)),
+                     gust_std=jnp.asarray(rng.uniform(0.0, 2.0, (n, 3))), gust_omega=jnp.asarray(rng.uniform(0.5, 5.0, n)),
+                     noise_p=jnp.full((n, 3), 0.01), noise_v=jnp.full((n, 3), 0.02),
+                     noise_period=jnp.asarray(rng.choice([0.02, 0.0137, 0.001, 0.0006], n)),
+                     delay=jnp.asarray(rng.uniform(0.02, 0.05, n)), dist_seed=jnp.asarray(D.run_seeds(n, offset=7)))
+
+
+def test_disturbed_table_independent_of_chunks_and_block_mates():
+    """simulate_batch on a disturbed batch: the same table bits for another chunk_size (same
+    block_size, as the engine guarantees) and for the samples in another order (other block
+    mates: the window moves and the short-period fallback run only where some sample of the
+    block needs them, which must not change any other sample); another block_size agrees to
+    float32 rounding."""
+    n, bs = 40, 8
+    pb = _disturbed_batch(n)
+    kw = dict(t_final=0.3, dt=1e-3, reference=HOVER, progress=False, block_size=bs)
+    a = q.simulate_batch(pb, **kw)
+    assert a.metadata["config"]["disturbance"] == repr(D.Spec())
+    b = q.simulate_batch(pb, chunk_size=16, **kw)
+    perm = np.random.default_rng(0).permutation(n)
+    c = q.simulate_batch(jax.tree.map(lambda x: x[perm], pb), **kw)
+    d = q.simulate_batch(pb, **{**kw, "block_size": 16})
+    metrics = a.metric_names
+    assert "final_e1" in metrics
+    for k in metrics + ["status", "fail_step"]:
+        np.testing.assert_array_equal(a.table[k], b.table[k], err_msg=k)
+        np.testing.assert_array_equal(a.table[k][perm], c.table[k], err_msg=k)
+        if k in ("status", "fail_step"):
+            np.testing.assert_array_equal(a.table[k], d.table[k], err_msg=k)
+        else:
+            np.testing.assert_allclose(a.table[k], d.table[k], rtol=1e-4, atol=1e-6, err_msg=k)
+
+
+def test_monte_carlo_loop_is_the_direct_definition_in_float64():
+    """The loop with per-step frames (simulate_batch) against simulate, which evaluates gusts,
+    noise and delay from t at every RK4 stage: the same closed loop to rounding."""
+    with jax.enable_x64(True):
+        pb = _disturbed_batch(4)
+        kw = dict(t_final=0.5, dt=1e-3, reference=HOVER)
+        res = q.simulate_batch(pb, progress=False, **kw)
+        for i in range(4):
+            one = jax.tree.map(lambda x: x[i], pb)
+            tr = q.simulate(one, save_every=1, disturbance=True, **kw)
+            e1 = np.linalg.norm(np.asarray(tr.e1), axis=-1)
+            np.testing.assert_allclose(res.table["final_e1"][i], e1[-1], rtol=1e-10)
+            np.testing.assert_allclose(res.table["max_e1"][i], e1.max(), rtol=1e-10)

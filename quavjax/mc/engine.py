@@ -11,7 +11,8 @@ Layout of one call:
   dtype, XLA version and machine): every block runs the same compiled code. Traces of chosen
   and worst samples are re-run by that same program on their own block (bits checked).
 
-Per sample, the scan carry holds (k, y, Kahan term, metric carries, status, fail step). In step
+Per sample, the scan carry holds (k, y, Kahan term, metric carries, status, fail step, the
+disturbance carry of quavjax.disturbance's fast path: () when no disturbance is on). In step
 k the RK4 first stage evaluates ``sim.signals_and_rate(t_k, y_k)``; the same Signals feed the
 metrics (no second evaluation). After a failure the sample's state is frozen at its last good
 value and its metric updates stop, so NaN or inf never enters a metric carry.
@@ -81,21 +82,23 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
     """The scan body of one sample: (carry) -> (carry, (sig_k, k)) and the final-state update."""
     ctx = Ctx(p, ex, dt, n_steps)
     dtype = jnp.result_type(p.kappa1)
+    # disturbances: per-run constants here, one frame of values per step (disturbance.advance)
+    prep = dist_mod.prepare(p, setup.disturbance, dt)
 
-    def rate(t, y):
-        return sim.signals_and_rate(t, y, p, setup, model=model, law=law)
+    def rate(t, y, stage=None):
+        return sim.signals_and_rate(t, y, p, setup, model=model, law=law, stage=stage)
 
-    def f(t, y):
-        return rate(t, y)[1]
+    def f(t, y, stage=None):
+        return rate(t, y, stage)[1]
 
     def update_metrics(mc, k, t, sig, y, ok):
         new = tuple(m.update(c, k, t, sig, y, ctx) for m, c in zip(metrics, mc))
         return _tree_where(ok, new, mc)
 
-    def observe(k, y, mc, status):
+    def observe(k, y, mc, status, stage=None):
         """Signals of state k fed to the metrics (while the sample is ok), and its rate k1."""
         t = k.astype(dtype) * dt
-        sig, k1 = rate(t, y)
+        sig, k1 = rate(t, y, stage)
         active = status == STATUS_OK
         # finiteness of the rate (computed anyway) stands for the signals: checking every
         # signal would keep signals no metric uses (arcsin, arctan of the attitude) alive
@@ -103,9 +106,10 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
         return t, sig, k1, active, sig_ok, update_metrics(mc, k, t, sig, y, active & sig_ok)
 
     def body(carry, _):
-        k, y, comp, mc, status, fstep = carry
-        t, sig, k1, active, sig_ok, mc = observe(k, y, mc, status)
-        dy = rk4_increment(f, t, y, dt, k1=k1)  # RK4 from the k1 already evaluated
+        k, y, comp, mc, status, fstep, dc = carry
+        frame, dc = dist_mod.advance(prep, dc, k, p, dt)
+        t, sig, k1, active, sig_ok, mc = observe(k, y, mc, status, dist_mod.stage(frame, 0))
+        dy = rk4_increment(dist_mod.later_stages(f, frame), t, y, dt, k1=k1)  # RK4 from the k1 already evaluated
         if compensated:
             y_new, comp_new = kahan_add(y, comp, dy)
         else:
@@ -119,15 +123,15 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
         keep = status == STATUS_OK
         y = _tree_where(keep, y_new, y)
         comp = _tree_where(keep, comp_new, comp)
-        return (k + 1, y, comp, mc, status, fstep), sig
+        return (k + 1, y, comp, mc, status, fstep, dc), sig
 
     def final(carry):
-        k, y, comp, mc, status, fstep = carry
+        k, y, comp, mc, status, fstep, dc = carry
         _, sig, _, active, sig_ok, mc = observe(k, y, mc, status)
         fail_now = active & ~sig_ok
         status = jnp.where(fail_now, STATUS_NONFINITE, status).astype(jnp.int32)
         fstep = jnp.where(fail_now, k, fstep).astype(jnp.int32)
-        return (k, y, comp, mc, status, fstep), sig
+        return (k, y, comp, mc, status, fstep, dc), sig
 
     def init():
         y0 = sim.initial_state(p, setup.basis, law, model=model, setup=setup)
@@ -136,7 +140,8 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
         sig_z = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         mc0 = tuple(m.init(sig_z, y0, ctx) for m in metrics)
         zero = jnp.zeros((), jnp.int32)
-        return (zero, y0, jax.tree.map(jnp.zeros_like, y0), mc0, zero, zero - 1)
+        dc0 = dist_mod.init_carry(prep, p, zero, dt, model=model)
+        return (zero, y0, jax.tree.map(jnp.zeros_like, y0), mc0, zero, zero - 1, dc0)
 
     return init, body, final, ctx
 
@@ -177,7 +182,7 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
 
             carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
     carry, sig = final(carry)
-    _, y, _, mc, status, fstep = carry
+    _, y, _, mc, status, fstep, _ = carry
     out = {}
     for m, c in zip(metrics, mc):
         for key, val in m.finalize(c, ctx).items():
