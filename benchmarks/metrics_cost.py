@@ -1,0 +1,137 @@
+"""What the table costs: simulate_batch with its default metrics against the bare kernel,
+side by side in one process (issue 14, item 3: default metrics >= 90 % of the bare kernel).
+
+    python benchmarks/metrics_cost.py                  # N = 16384, 2,000 steps, float32
+    python benchmarks/metrics_cost.py --x64 --repeats 5
+
+The API as imported (``import quavjax as q``: its CPU settings, its devices), on the paper's
+loop (``q.paper_params()`` broadcast to N samples, helix, scalar law, intermediary model), RK4
+at dt = 1e-3. Cases, each timed once per round, rounds interleaved (a noisy machine hits every
+case alike), the compile call first and apart:
+
+- kernel: the bare closed loop as simulate_batch lays it out (one share per device, a loop
+  over blocks of block_size samples, vmap of lax.scan over sim.vector_field + RK4): final
+  states only; no signals, no status, no blow-up check (benchmarks/bench.py's kernel);
+- one_metric: simulate_batch(metrics=["final_e1"]): the engine's own work (signals of each
+  state, finiteness and blow-up status, fail step) with the cheapest metric;
+- default: simulate_batch with its default metrics (13 Metric objects, 14 columns).
+
+Rate = N x steps / wall [sample-steps/s]; ratio = rate / kernel rate (min walls and median
+walls). Writes benchmarks/results/metrics-cost-<UTC stamp>.json and .md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import statistics
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+CASES = ("kernel", "one_metric", "default")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=16384)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--block-size", type=int, default=1024, help="simulate_batch's block_size (its default: 1024)")
+    ap.add_argument("--x64", action="store_true", help="float64 (jax_enable_x64)")
+    ap.add_argument("--label", default="", help="a name for this run (baseline, final, ...)")
+    ap.add_argument("--no-write", action="store_true", help="print only")
+    ns = ap.parse_args(argv)
+
+    sys.path.insert(0, ROOT)
+    sys.path.insert(0, HERE)
+    import jax
+
+    if ns.x64:
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    import quavjax as q
+    from bench import _blocked_kernel_fn
+    from disturbed_speed import _git
+    from quavjax import params as P
+    from quavjax import sim
+
+    dt = 1e-3
+    n_dev = jax.local_device_count()
+    batch = P.broadcast_batch(q.paper_params(), ns.n)
+    kw = dict(t_final=ns.steps * dt, dt=dt, progress=False, block_size=ns.block_size)
+    kern, block = _blocked_kernel_fn(jax, ns.steps, dt, 1, ns.n, n_dev, cap=ns.block_size)
+    setup = sim.make_setup()  # the paper's helix and basis, no disturbance
+    shares = kern(jax.tree.map(jnp.asarray, batch), setup)
+
+    def run(case):
+        if case == "kernel":
+            out = kern(shares, setup)
+            jax.block_until_ready(out)
+            return {"final_p_mean": float(np.mean([np.asarray(o.p).mean() for o in out]))}
+        r = q.simulate_batch(batch, metrics=["final_e1"] if case == "one_metric" else "default", **kw)
+        return {"counts": r.counts(), "columns": len(r.table)}
+
+    first, walls, info = {}, {c: [] for c in CASES}, {}
+    for c in CASES:
+        t0 = time.perf_counter()
+        info[c] = run(c)
+        first[c] = time.perf_counter() - t0
+        print(f"compile+run {c}: {first[c]:.1f} s  {info[c]}", flush=True)
+    for rep in range(ns.repeats):
+        for c in CASES:
+            t0 = time.perf_counter()
+            run(c)
+            walls[c].append(time.perf_counter() - t0)
+        print(f"round {rep + 1}: " + ", ".join(f"{c} {walls[c][-1]:.2f} s" for c in CASES), flush=True)
+
+    work = ns.n * ns.steps
+    rows = {}
+    for c in CASES:
+        rows[c] = {"walls_s": walls[c], "first_call_s": first[c], "rate_min_wall": work / min(walls[c]),
+                   "rate_median_wall": work / statistics.median(walls[c]), **info[c]}
+    for c in CASES:
+        rows[c]["ratio_min"] = rows[c]["rate_min_wall"] / rows["kernel"]["rate_min_wall"]
+        rows[c]["ratio_median"] = rows[c]["rate_median_wall"] / rows["kernel"]["rate_median_wall"]
+
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    dtype = "float64" if ns.x64 else "float32"
+    commit = _git("rev-parse", "--short", "HEAD")
+    dirty = bool(_git("status", "--porcelain", "--", "quavjax"))
+    head = (f"# Metric cost{' (' + ns.label + ')' if ns.label else ''}, {stamp}\n\n"
+            f"Paper's loop, N = {ns.n}, {ns.steps} RK4 steps at dt = 1e-3, {dtype}, blocks of {block}; "
+            f"{n_dev} CPU devices, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; commit {commit}"
+            f"{' + uncommitted changes under quavjax/' if dirty else ''}; {ns.repeats} interleaved warm rounds "
+            f"(compile call not counted). `python benchmarks/metrics_cost.py {' '.join(argv or sys.argv[1:])}`\n")
+    lines = [head, "| case | M sample-steps/s (min wall) | x kernel (min) | M sample-steps/s (median wall) "
+             "| x kernel (median) | compile+first call [s] |", "|---|---|---|---|---|---|"]
+    for c in CASES:
+        r = rows[c]
+        lines.append(f"| {c} | {r['rate_min_wall'] / 1e6:.2f} | {r['ratio_min']:.2f} | {r['rate_median_wall'] / 1e6:.2f} "
+                     f"| {r['ratio_median']:.2f} | {r['first_call_s']:.1f} |")
+    lines.append(f"\nTarget (issue 14, item 3): default >= 0.90 x kernel: "
+                 f"{'MET' if rows['default']['ratio_median'] >= 0.9 else 'NOT MET'} "
+                 f"({rows['default']['ratio_median']:.2f} median, {rows['default']['ratio_min']:.2f} min).")
+    text = "\n".join(lines)
+    print(text)
+    if not ns.no_write:
+        os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
+        path = os.path.join(HERE, "results", f"metrics-cost-{stamp}")
+        meta = {"label": ns.label, "n": ns.n, "steps": ns.steps, "dt": dt, "dtype": dtype, "block": block,
+                "repeats": ns.repeats, "devices": n_dev, "cpus": os.cpu_count(), "load_avg_at_end": os.getloadavg(),
+                "jax": jax.__version__, "commit": commit, "uncommitted_changes": dirty, "rows": rows}
+        with open(path + ".json", "w") as fh:
+            json.dump(meta, fh, indent=1, default=str)
+        with open(path + ".md", "w") as fh:
+            fh.write(text + "\n")
+        print("wrote", path + ".json", path + ".md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
