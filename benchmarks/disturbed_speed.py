@@ -24,13 +24,9 @@ and .md (--label names the run, e.g. baseline / final).
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
-import statistics
 import subprocess
 import sys
-import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -89,6 +85,8 @@ def main(argv=None):
         ap.error(f"--cases must include nominal and name only {CASES}; got {cases}")
 
     sys.path.insert(0, ROOT)
+    sys.path.insert(0, HERE)
+    import _rounds
     import jax
 
     if ns.x64:
@@ -100,32 +98,14 @@ def main(argv=None):
     dt = 1e-3
     kw = dict(t_final=ns.steps * dt, dt=dt, progress=False)
     bs = batches(ns.n, ns.noise_period, noise_spread=ns.noise_spread)
-    first, walls, summary = {}, {c: [] for c in cases}, {}
-    for c in cases:
-        t0 = time.perf_counter()
+    def run(c):
         r = q.simulate_batch(bs[c], **kw)
-        first[c] = time.perf_counter() - t0
-        summary[c] = {"counts": r.counts(), "disturbance": r.metadata["config"]["disturbance"],
-                      "mean_max_e1_after": float(np.mean(r.table["max_e1_after"]))}
-        print(f"compile+run {c}: {first[c]:.1f} s  {summary[c]}", flush=True)
-    for rep in range(ns.repeats):
-        for c in cases:
-            t0 = time.perf_counter()
-            q.simulate_batch(bs[c], **kw)
-            walls[c].append(time.perf_counter() - t0)
-        print(f"round {rep + 1}: " + ", ".join(f"{c} {walls[c][-1]:.2f} s" for c in cases), flush=True)
+        return {"counts": r.counts(), "disturbance": r.metadata["config"]["disturbance"],
+                "mean_max_e1_after": float(np.mean(r.table["max_e1_after"]))}
 
-    work = ns.n * ns.steps
-    rows = {}
-    for c in cases:
-        w_min, w_med = min(walls[c]), statistics.median(walls[c])
-        rows[c] = {"walls_s": walls[c], "first_call_s": first[c], "rate_min_wall": work / w_min,
-                   "rate_median_wall": work / w_med, **summary[c]}
-    for c in cases:
-        rows[c]["ratio_min"] = rows[c]["rate_min_wall"] / rows["nominal"]["rate_min_wall"]
-        rows[c]["ratio_median"] = rows[c]["rate_median_wall"] / rows["nominal"]["rate_median_wall"]
-
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    first, walls, info = _rounds.interleaved(cases, run, ns.repeats)
+    rows = _rounds.rate_rows(cases, first, walls, info, ns.n * ns.steps, "nominal")
+    stamp = _rounds.stamp()
     dtype = "float64" if ns.x64 else "float32"
     commit = _git("rev-parse", "--short", "HEAD")
     dirty = bool(_git("status", "--porcelain", "--", *LOOP_FILES))
@@ -135,26 +115,14 @@ def main(argv=None):
             f"{os.getloadavg()[0]:.2f}; commit {commit}{DIRTY if dirty else ''}; "
             f"{ns.repeats} interleaved warm rounds (compile call not counted); noise_period {ns.noise_period} s"
             f"{f' x U(1 -+ {ns.noise_spread})' if ns.noise_spread else ''}.\n")
-    lines = [head, "| case | M sample-steps/s (min wall) | x nominal (min) | M sample-steps/s (median wall) "
-             "| x nominal (median) | compile+first call [s] |", "|---|---|---|---|---|---|"]
-    for c in cases:
-        r = rows[c]
-        lines.append(f"| {c} | {r['rate_min_wall'] / 1e6:.2f} | {r['ratio_min']:.2f} | {r['rate_median_wall'] / 1e6:.2f} "
-                     f"| {r['ratio_median']:.2f} | {r['first_call_s']:.1f} |")
-    text = "\n".join(lines)
+    text = "\n".join([head] + _rounds.table(cases, rows, "nominal"))
     print(text)
     if not ns.no_write:
-        os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-        path = os.path.join(HERE, "results", f"disturbed-speed-{stamp}")
         meta = {"label": ns.label, "n": ns.n, "steps": ns.steps, "dt": dt, "dtype": dtype, "repeats": ns.repeats,
                 "noise_period": ns.noise_period, "noise_spread": ns.noise_spread, "devices": jax.local_device_count(), "cpus": os.cpu_count(),
                 "load_avg_at_end": os.getloadavg(), "jax": jax.__version__, "commit": commit,
                 "uncommitted_loop_changes": dirty, "rows": rows}
-        with open(path + ".json", "w") as fh:
-            json.dump(meta, fh, indent=1, default=str)
-        with open(path + ".md", "w") as fh:
-            fh.write(text + "\n")
-        print("wrote", path + ".json", path + ".md")
+        _rounds.write("disturbed-speed", stamp, text, meta)
     return 0
 
 

@@ -23,12 +23,8 @@ walls). Writes benchmarks/results/metrics-cost-<UTC stamp>.json and .md.
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
-import statistics
 import sys
-import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -56,6 +52,7 @@ def main(argv=None):
     import numpy as np
 
     import quavjax as q
+    import _rounds
     from bench import _blocked_kernel_fn
     from disturbed_speed import _git
     from quavjax import params as P
@@ -77,29 +74,9 @@ def main(argv=None):
         r = q.simulate_batch(batch, metrics=["final_e1"] if case == "one_metric" else "default", **kw)
         return {"counts": r.counts(), "columns": len(r.table)}
 
-    first, walls, info = {}, {c: [] for c in CASES}, {}
-    for c in CASES:
-        t0 = time.perf_counter()
-        info[c] = run(c)
-        first[c] = time.perf_counter() - t0
-        print(f"compile+run {c}: {first[c]:.1f} s  {info[c]}", flush=True)
-    for rep in range(ns.repeats):
-        for c in CASES:
-            t0 = time.perf_counter()
-            run(c)
-            walls[c].append(time.perf_counter() - t0)
-        print(f"round {rep + 1}: " + ", ".join(f"{c} {walls[c][-1]:.2f} s" for c in CASES), flush=True)
-
-    work = ns.n * ns.steps
-    rows = {}
-    for c in CASES:
-        rows[c] = {"walls_s": walls[c], "first_call_s": first[c], "rate_min_wall": work / min(walls[c]),
-                   "rate_median_wall": work / statistics.median(walls[c]), **info[c]}
-    for c in CASES:
-        rows[c]["ratio_min"] = rows[c]["rate_min_wall"] / rows["kernel"]["rate_min_wall"]
-        rows[c]["ratio_median"] = rows[c]["rate_median_wall"] / rows["kernel"]["rate_median_wall"]
-
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    first, walls, info = _rounds.interleaved(CASES, run, ns.repeats)
+    rows = _rounds.rate_rows(CASES, first, walls, info, ns.n * ns.steps, "kernel")
+    stamp = _rounds.stamp()
     dtype = "float64" if ns.x64 else "float32"
     commit = _git("rev-parse", "--short", "HEAD")
     dirty = bool(_git("status", "--porcelain", "--", "quavjax"))
@@ -108,28 +85,17 @@ def main(argv=None):
             f"{n_dev} CPU devices, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; commit {commit}"
             f"{' + uncommitted changes under quavjax/' if dirty else ''}; {ns.repeats} interleaved warm rounds "
             f"(compile call not counted). `python benchmarks/metrics_cost.py {' '.join(argv or sys.argv[1:])}`\n")
-    lines = [head, "| case | M sample-steps/s (min wall) | x kernel (min) | M sample-steps/s (median wall) "
-             "| x kernel (median) | compile+first call [s] |", "|---|---|---|---|---|---|"]
-    for c in CASES:
-        r = rows[c]
-        lines.append(f"| {c} | {r['rate_min_wall'] / 1e6:.2f} | {r['ratio_min']:.2f} | {r['rate_median_wall'] / 1e6:.2f} "
-                     f"| {r['ratio_median']:.2f} | {r['first_call_s']:.1f} |")
-    lines.append(f"\nTarget (issue 14, item 3): default >= 0.90 x kernel: "
-                 f"{'MET' if rows['default']['ratio_median'] >= 0.9 else 'NOT MET'} "
-                 f"({rows['default']['ratio_median']:.2f} median, {rows['default']['ratio_min']:.2f} min).")
+    met = rows["default"]["ratio_median"] >= 0.9
+    lines = [head] + _rounds.table(CASES, rows, "kernel") + [
+        f"\nTarget (issue 14, item 3): default >= 0.90 x kernel: {'MET' if met else 'NOT MET'} "
+        f"({rows['default']['ratio_median']:.2f} median, {rows['default']['ratio_min']:.2f} min)."]
     text = "\n".join(lines)
     print(text)
     if not ns.no_write:
-        os.makedirs(os.path.join(HERE, "results"), exist_ok=True)
-        path = os.path.join(HERE, "results", f"metrics-cost-{stamp}")
         meta = {"label": ns.label, "n": ns.n, "steps": ns.steps, "dt": dt, "dtype": dtype, "block": block,
                 "repeats": ns.repeats, "devices": n_dev, "cpus": os.cpu_count(), "load_avg_at_end": os.getloadavg(),
                 "jax": jax.__version__, "commit": commit, "uncommitted_changes": dirty, "rows": rows}
-        with open(path + ".json", "w") as fh:
-            json.dump(meta, fh, indent=1, default=str)
-        with open(path + ".md", "w") as fh:
-            fh.write(text + "\n")
-        print("wrote", path + ".json", path + ".md")
+        _rounds.write("metrics-cost", stamp, text, meta)
     return 0
 
 
