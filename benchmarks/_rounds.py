@@ -8,9 +8,19 @@ import datetime
 import json
 import os
 import statistics
+import subprocess
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+
+def git(*args):
+    """git's output in the repository ("" where git is missing or fails)."""
+    try:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=30).stdout.strip()
+    except Exception:  # noqa: BLE001
+        return ""
 
 
 def interleaved(cases, run, repeats):

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -57,13 +56,6 @@ def batches(n, noise_period=0.02, seed=0, noise_spread=0.0):
                               dist_seed=seeds),
         "delay": base.replace(delay=jnp.asarray(rng.uniform(0.02, 0.1, n), dtype)),
     }
-
-
-def _git(*args):
-    try:
-        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=30).stdout.strip()
-    except Exception:  # noqa: BLE001
-        return ""
 
 
 def main(argv=None):
@@ -107,8 +99,8 @@ def main(argv=None):
     rows = _rounds.rate_rows(cases, first, walls, info, ns.n * ns.steps, "nominal")
     stamp = _rounds.stamp()
     dtype = "float64" if ns.x64 else "float32"
-    commit = _git("rev-parse", "--short", "HEAD")
-    dirty = bool(_git("status", "--porcelain", "--", *LOOP_FILES))
+    commit = _rounds.git("rev-parse", "--short", "HEAD")
+    dirty = bool(_rounds.git("status", "--porcelain", "--", *LOOP_FILES))
     head = (f"# Disturbed-loop speed{' (' + ns.label + ')' if ns.label else ''}, {stamp}\n\n"
             f"simulate_batch (API as imported), paper's loop, N = {ns.n}, {ns.steps} steps at dt = 1e-3, {dtype}, "
             f"default metrics and block size; {jax.local_device_count()} CPU devices, {os.cpu_count()} CPUs, load "

@@ -54,7 +54,6 @@ def main(argv=None):
     import quavjax as q
     import _rounds
     from bench import _blocked_kernel_fn
-    from disturbed_speed import _git
     from quavjax import params as P
     from quavjax import sim
 
@@ -78,8 +77,8 @@ def main(argv=None):
     rows = _rounds.rate_rows(CASES, first, walls, info, ns.n * ns.steps, "kernel")
     stamp = _rounds.stamp()
     dtype = "float64" if ns.x64 else "float32"
-    commit = _git("rev-parse", "--short", "HEAD")
-    dirty = bool(_git("status", "--porcelain", "--", "quavjax"))
+    commit = _rounds.git("rev-parse", "--short", "HEAD")
+    dirty = bool(_rounds.git("status", "--porcelain", "--", "quavjax"))
     head = (f"# Metric cost{' (' + ns.label + ')' if ns.label else ''}, {stamp}\n\n"
             f"Paper's loop, N = {ns.n}, {ns.steps} RK4 steps at dt = 1e-3, {dtype}, blocks of {block}; "
             f"{n_dev} CPU devices, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; commit {commit}"
