@@ -90,6 +90,7 @@ def main(argv=None):
     dt = 1e-3
     kw = dict(t_final=ns.steps * dt, dt=dt, progress=False)
     bs = batches(ns.n, ns.noise_period, noise_spread=ns.noise_spread)
+
     def run(c):
         r = q.simulate_batch(bs[c], **kw)
         return {"counts": r.counts(), "disturbance": r.metadata["config"]["disturbance"],

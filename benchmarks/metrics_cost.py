@@ -14,7 +14,9 @@ case alike), the compile call first and apart:
   states only; no signals, no status, no blow-up check (benchmarks/bench.py's kernel);
 - one_metric: simulate_batch(metrics=["final_e1"]): the engine's own work (signals of each
   state, finiteness and blow-up status, fail step) with the cheapest metric;
-- default: simulate_batch with its default metrics (13 Metric objects, 14 columns).
+- default: simulate_batch with its default metrics (13 Metric objects, 14 columns);
+- with --each, also "+<name>": final_e1 and one more default metric, for each of the other 12
+  (what each metric costs on its own).
 
 Rate = N x steps / wall [sample-steps/s]; ratio = rate / kernel rate (min walls and median
 walls). Writes benchmarks/results/metrics-cost-<UTC stamp>.json and .md.
@@ -39,6 +41,7 @@ def main(argv=None):
     ap.add_argument("--block-size", type=int, default=1024, help="simulate_batch's block_size (its default: 1024)")
     ap.add_argument("--x64", action="store_true", help="float64 (jax_enable_x64)")
     ap.add_argument("--label", default="", help="a name for this run (baseline, final, ...)")
+    ap.add_argument("--each", action="store_true", help="also time final_e1 + each other default metric")
     ap.add_argument("--no-write", action="store_true", help="print only")
     ns = ap.parse_args(argv)
 
@@ -56,6 +59,7 @@ def main(argv=None):
     from bench import _blocked_kernel_fn
     from quavjax import params as P
     from quavjax import sim
+    from quavjax.mc.metrics import default_metrics
 
     dt = 1e-3
     n_dev = jax.local_device_count()
@@ -65,16 +69,21 @@ def main(argv=None):
     setup = sim.make_setup()  # the paper's helix and basis, no disturbance
     shares = kern(jax.tree.map(jnp.asarray, batch), setup)
 
+    cases = list(CASES)
+    if ns.each:
+        cases += ["+" + m.name for m in default_metrics() if m.name != "final_e1"]
+
     def run(case):
         if case == "kernel":
             out = kern(shares, setup)
             jax.block_until_ready(out)
             return {"final_p_mean": float(np.mean([np.asarray(o.p).mean() for o in out]))}
-        r = q.simulate_batch(batch, metrics=["final_e1"] if case == "one_metric" else "default", **kw)
+        metrics = {"one_metric": ["final_e1"], "default": "default"}.get(case) or ["final_e1", case[1:]]
+        r = q.simulate_batch(batch, metrics=metrics, **kw)
         return {"counts": r.counts(), "columns": len(r.table)}
 
-    first, walls, info = _rounds.interleaved(CASES, run, ns.repeats)
-    rows = _rounds.rate_rows(CASES, first, walls, info, ns.n * ns.steps, "kernel")
+    first, walls, info = _rounds.interleaved(cases, run, ns.repeats)
+    rows = _rounds.rate_rows(cases, first, walls, info, ns.n * ns.steps, "kernel")
     stamp = _rounds.stamp()
     dtype = "float64" if ns.x64 else "float32"
     commit = _rounds.git("rev-parse", "--short", "HEAD")
@@ -85,7 +94,7 @@ def main(argv=None):
             f"{' + uncommitted changes under quavjax/' if dirty else ''}; {ns.repeats} interleaved warm rounds "
             f"(compile call not counted). `python benchmarks/metrics_cost.py {' '.join(argv or sys.argv[1:])}`\n")
     met = rows["default"]["ratio_median"] >= 0.9
-    lines = [head] + _rounds.table(CASES, rows, "kernel") + [
+    lines = [head] + _rounds.table(cases, rows, "kernel") + [
         f"\nTarget (issue 14, item 3): default >= 0.90 x kernel: {'MET' if met else 'NOT MET'} "
         f"({rows['default']['ratio_median']:.2f} median, {rows['default']['ratio_min']:.2f} min)."]
     text = "\n".join(lines)
