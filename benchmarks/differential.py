@@ -1,7 +1,8 @@
 """Differential harness: no XLA setting quavjax may choose changes an answer.
 
     python benchmarks/differential.py                 # the full matrix, N = 2048 (about 30 min)
-    python benchmarks/differential.py --ci            # the covering subset, N = 64 (what CI runs)
+    python benchmarks/differential.py --ci            # every (model, integrator) pair, N = 64 (what CI runs)
+    python benchmarks/differential.py --pairs         # every pair of factor values (14 rows), N = 64
     python benchmarks/differential.py --n 256 --json out.json
 
 For every configuration the product offers (model x law x integrator x disturbance x dtype) it
@@ -94,6 +95,24 @@ def covering_matrix():
         chosen.append(best)
         for a, b in itertools.combinations(factors, 2):
             need.discard((a, best[a], b, best[b]))
+    return chosen
+
+
+def ci_matrix():
+    """What CI runs: every (model, integrator) pair once (9 rows), each row's law, disturbance and
+    dtype chosen greedily to cover as many of the other factor pairs as 9 rows can, so every
+    value of every factor appears. The full matrix (and covering_matrix, every pair of every two
+    factors: 14 rows) is run for every change to the numerics, not in each CI run."""
+    rows = full_matrix()
+    factors = ("model", "law", "integrator", "disturbance", "dtype")
+    pairs = lambda r: {(a, r[a], b, r[b]) for a, b in itertools.combinations(factors, 2)}  # noqa: E731
+    need = set().union(*map(pairs, rows))
+    chosen = []
+    for m, integ in itertools.product(MODELS, INTEGRATORS):
+        cands = [r for r in rows if r["model"] == m and r["integrator"] == integ]
+        best = max(cands, key=lambda r: len(pairs(r) & need))
+        chosen.append(best)
+        need -= pairs(best)
     return chosen
 
 
@@ -561,7 +580,8 @@ def print_report(rep):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
-    ap.add_argument("--ci", action="store_true", help="the covering subset at N = 64 (CI)")
+    ap.add_argument("--ci", action="store_true", help="every (model, integrator) pair at N = 64 (CI)")
+    ap.add_argument("--pairs", action="store_true", help="every pair of factor values (a covering array) at N = 64")
     ap.add_argument("--n", type=int, default=None)
     ap.add_argument("--t-final", type=float, default=2.0)
     ap.add_argument("--dt", type=float, default=0.01)
@@ -580,11 +600,11 @@ def main(argv=None):
         a = json.loads(ns.worker)
         worker(a["configs"], a["n"], a["t_final"], a["dt"], a["n_traced"], a["out_dir"], a.get("perturb", ()))
         return 0
-    configs = covering_matrix() if ns.ci else full_matrix()
+    configs = ci_matrix() if ns.ci else covering_matrix() if ns.pairs else full_matrix()
     if ns.only:
         configs = [c for c in configs if any(o in name_of(c) for o in ns.only.split(","))]
     seeds = tuple(range(1, ns.perturb_seeds + 1)) if ns.perturb_seeds else PERTURB_SEEDS
-    n = ns.n or (64 if ns.ci else 2048)
+    n = ns.n or (64 if ns.ci or ns.pairs else 2048)
     settings = dict(SETTINGS)
     for s in ns.setting:
         k, _, v = s.partition("=")

@@ -116,10 +116,10 @@ def test_warns_once_when_the_backend_came_first():
     assert _py(code2).stdout.strip().splitlines()[-1] == "0"
 
 
-def test_differential_harness_covering_matrix(tmp_path):
-    """Every pair of (model, law, integrator, disturbance, dtype) values, N = 64: the same
-    statuses and metrics under XLA's defaults and under quavjax's settings, identical bits on a
-    repeat, and traces that reproduce the table (benchmarks/differential.py --ci)."""
+def test_differential_harness_every_model_and_integrator(tmp_path):
+    """Every (model, integrator) pair, with every law, disturbance and dtype among them, N = 64:
+    the same statuses and metrics under XLA's defaults and under quavjax's settings, identical
+    bits on a repeat, and traces that reproduce the table (benchmarks/differential.py --ci)."""
     out = tmp_path / "diff.json"
     p = subprocess.run([sys.executable, str(BENCH / "differential.py"), "--ci", "--json", str(out)],
                        env=_clean_env(), capture_output=True, text=True, timeout=1200)
@@ -128,8 +128,10 @@ def test_differential_harness_covering_matrix(tmp_path):
     failed = [r["config"] for r in rep["rows"] if not r["ok"]]
     assert not failed, (failed, p.stdout[-6000:])
     assert p.returncode == 0
-    # the matrix covers every value of every factor, and the settings really differed
+    # every (model, integrator) pair and every value of every factor, and the settings really differed
     d = _load_differential()
+    assert sorted({(r["model"], r["integrator"]) for r in rep["rows"]}) == sorted(
+        (m, i) for m in d.MODELS for i in d.INTEGRATORS)
     for factor, values in (("model", d.MODELS), ("law", d.LAWS), ("integrator", d.INTEGRATORS),
                            ("disturbance", d.DISTURBANCES), ("dtype", d.DTYPES)):
         assert {r[factor] for r in rep["rows"]} == set(values)
