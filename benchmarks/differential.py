@@ -220,10 +220,17 @@ def worker(configs, n, t_final, dt, n_traced, out_dir, perturb=()):
         np.savez(os.path.join(out_dir, nm + ".table.npz"), **table)
         np.savez(os.path.join(out_dir, nm + ".traces.npz"), **traces)
         info["configs"][nm] = {"repeat_differs": repeat, "wall_s": wall, "devices": ndev}
+        _write_info(out_dir, info)  # as it goes: a stopped worker's finished configurations stay usable
         jax.clear_caches()  # hundreds of compiled programs in one process exhaust LLVM's JIT memory maps
         print(f"  {nm}: {wall:.1f} s, statuses {np.bincount(table['status'], minlength=4).tolist()}", flush=True)
-    with open(os.path.join(out_dir, "info.json"), "w") as fh:
+    _write_info(out_dir, info)
+
+
+def _write_info(out_dir, info):
+    tmp = os.path.join(out_dir, "info.json.tmp")
+    with open(tmp, "w") as fh:
         json.dump(info, fh)
+    os.replace(tmp, os.path.join(out_dir, "info.json"))
 
 
 # --------------------------------------------------------------------------- comparison
