@@ -16,7 +16,7 @@ import pytest
 import quavjax.mc as mc
 from quavjax.mc import metrics as metrics_mod
 from quavjax.mc import results as results_mod
-from quavjax.mc.engine import STATUS_NAMES
+from quavjax.mc.status import STATUS_NAMES
 from quavjax.params import VECTOR_FIELDS, field_names
 
 KW = dict(t_final=0.05, dt=0.01, chunk_size=8, block_size=4, progress=False, devices=1)

@@ -2,7 +2,8 @@
 metrics (chunked, sharded over local devices, resumable), result tables and summaries."""
 
 from .accuracy import check_accuracy, choose_dt
-from .engine import STATUS_NAMES, run, simulate_batch
+from .engine import run, simulate_batch
+from .status import STATUS_NAMES
 from .metrics import Ctx, Metric, default_metrics
 from .results import Results, column_stats, column_unit, format_summary, load_results, summary
 from .sampling import sample

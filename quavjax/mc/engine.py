@@ -52,8 +52,7 @@ from .metrics import Ctx
 from .progress import Progress
 from .results import Results, TraceParts, param_columns
 
-STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE, STATUS_UNFINISHED = 0, 1, 2, 3
-STATUS_NAMES = {0: "ok", 1: "diverged", 2: "non-finite", 3: "unfinished"}
+from .status import STATUS_DIVERGED, STATUS_NAMES, STATUS_NONFINITE, STATUS_OK
 INTEGRATORS = ("rk4", "dopri5")
 DEFAULT_CHUNK = 16384
 

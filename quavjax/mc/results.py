@@ -39,6 +39,7 @@ from typing import Any, Optional
 import numpy as np
 
 from ..params import VECTOR_FIELDS, Params, field_names
+from .status import STATUS_NAMES
 
 AXES = ("x", "y", "z")
 
@@ -320,8 +321,6 @@ PARQUET_OPTIONS = dict(compression="snappy", use_dictionary=False)
 def _status_codes(metadata: dict) -> dict:
     codes = metadata.get("status_codes")
     if not codes:
-        from .engine import STATUS_NAMES  # lazily: engine imports this module
-
         codes = STATUS_NAMES
     return {str(k): str(v) for k, v in codes.items()}
 

@@ -28,8 +28,7 @@ import jax.numpy as jnp
 from .. import sim
 from ..integrate import dense_eval, dopri5_step
 from .metrics import Ctx
-
-STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE, STATUS_UNFINISHED = 0, 1, 2, 3
+from .status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK, STATUS_UNFINISHED
 
 SAFETY, FAC_MIN, FAC_MAX = 0.9, 0.2, 10.0  # step controller (Hairer's dopri5 defaults)
 

@@ -14,7 +14,7 @@ import math
 import numpy as np
 
 from .. import stats
-from ..mc.engine import STATUS_NAMES
+from ..mc.status import STATUS_NAMES
 from ..mc.results import Results, summary
 from . import style
 from .section import Figure, Section, Table
