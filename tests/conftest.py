@@ -28,3 +28,22 @@ def cache_env(tmp_path_factory):
     env["JAX_PLATFORMS"] = "cpu"
     env.pop("HYDRA_FULL_ERROR", None)
     return env
+
+
+# The longest test files first. pytest-xdist (--dist loadfile, --no-loadscope-reorder in
+# pyproject.toml) hands whole files to its two workers in collection order, so a long file
+# collected late runs alone at the end while the other worker idles. Ranked by the files' summed
+# test durations on this project's 2-core machine (see the README's "Tests and CI"); the rest keep
+# their order.
+SLOW_FIRST = (
+    "test_xla_settings.py",
+    "test_full_app.py",
+    "test_gpu_bench.py",
+    "test_campaign.py",
+    "test_mc_engine.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FIRST)))  # stable: a file keeps its order
