@@ -18,7 +18,7 @@ from .basis import Basis, grid_basis, make_basis, paper_basis  # noqa: E402
 from .mc import Results, UncertaintySpec, load_results, sample, simulate_batch, summary  # noqa: E402
 from .params import Params, paper_params  # noqa: E402
 from .reference import make_reference  # noqa: E402
-from .sim import Trajectory, simulate  # noqa: E402
+from .kernel import Trajectory, simulate  # noqa: E402
 
 __version__ = "0.1.0"
 

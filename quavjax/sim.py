@@ -1,12 +1,12 @@
-"""The closed loop: vector field, derived signals, and ``simulate`` (one run, decimated trace).
+"""The closed loop's equations: state, vector field, derived signals, and the argument checks of
+``simulate`` (the loop itself is integrated in quavjax.kernel).
 
-Static (compile-time): dt, step count, save_every, model, law, basis size.
+Static (compile-time): dt, step count, model, law, basis size.
 Traced: every leaf of Params, the reference's numbers, the basis centres and width, psi_star.
 """
 
 from __future__ import annotations
 
-import functools
 import math
 from typing import Any, NamedTuple, Optional
 
@@ -16,7 +16,6 @@ import jax.numpy as jnp
 from . import basis as rbf
 from . import controller, full, plant, theory
 from . import disturbance as dist_mod
-from .integrate import make_step
 from .params import Params, check_params
 from .reference import make_reference
 
@@ -130,28 +129,6 @@ def vector_field(params: Params, setup: Setup, *, model: str, law: str):
     return f
 
 
-class Trajectory(NamedTuple):
-    """A decimated run: T = n_steps // save_every + 1 samples, t[0] = 0."""
-
-    t: jnp.ndarray  # (T,)
-    p: jnp.ndarray  # (T, 3)
-    v: jnp.ndarray  # (T, 3)
-    e1: jnp.ndarray  # (T, 3)
-    e2: jnp.ndarray  # (T, 3)
-    chi: jnp.ndarray  # (T, 6) NN input (3.13)
-    U: jnp.ndarray  # (T, 3)
-    accel_in: jnp.ndarray  # (T, 3)
-    thrust: jnp.ndarray  # (T,)
-    attitude: jnp.ndarray  # (T, 3)
-    psi_hat: Optional[jnp.ndarray]  # (T,) scalar law, else None
-    W: Optional[jnp.ndarray]  # (T, P, 3) matrix law, else None
-    adapt_norm: jnp.ndarray  # (T,) psi_hat or ||W_hat||_F
-    S: jnp.ndarray  # (T,)
-    nn_term: jnp.ndarray  # (T,)
-    L2: jnp.ndarray  # (T,)
-    inner: Any = None  # Inner trace (T, ...) of the full model / sensor states, else None
-
-
 def steps_for(t_final: float, dt: float) -> int:
     """The step count for a horizon; t_final must be a whole number of steps (to 1e-9)."""
     if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
@@ -210,77 +187,6 @@ def make_setup(reference=None, basis=None, psi_star=0.0, disturbance=None) -> Se
     basis = rbf.paper_basis() if basis is None else basis
     spec = dist_mod.make_spec(disturbance, None)
     return Setup(ref, basis, jnp.asarray(psi_star, dtype=jnp.result_type(float)), spec)
-
-
-@functools.partial(jax.jit, static_argnames=("dt", "n_save", "save_every", "model", "law", "compensated"))
-def _simulate(params, setup, *, dt, n_save, save_every, model, law, compensated):
-    f = vector_field(params, setup, model=model, law=law)
-    step = make_step(f, dt, compensated=compensated)
-    y0 = initial_state(params, setup.basis, law, model=model, setup=setup)
-
-    def inner(carry, _):
-        return step(*carry), None
-
-    def outer(carry, _):
-        carry, _ = jax.lax.scan(inner, carry, None, length=save_every)
-        return carry, carry[1]
-
-    carry0 = (jnp.asarray(0, jnp.int32), y0, jax.tree.map(jnp.zeros_like, y0))
-    _, ys = jax.lax.scan(outer, carry0, None, length=n_save)
-    ys = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys)
-    dtype = params.kappa1.dtype
-    t = jnp.arange(n_save + 1, dtype=dtype) * (save_every * dt)
-    sig = jax.vmap(lambda ti, yi: signals_and_rate(ti, yi, params, setup, model=model, law=law)[0])(t, ys)
-    scalar = law == "scalar"
-    return Trajectory(
-        t=t, p=ys.p, v=ys.v, e1=sig.e1, e2=sig.e2, chi=sig.chi, U=sig.U, accel_in=sig.accel_in,
-        thrust=sig.thrust, attitude=sig.attitude,
-        psi_hat=ys.adapt if scalar else None, W=None if scalar else ys.adapt,
-        adapt_norm=sig.adapt_norm, S=sig.S, nn_term=sig.nn_term, L2=sig.L2,
-        inner=ys.inner if isinstance(ys.inner, Inner) else None,
-    )
-
-
-def simulate(
-    params: Params,
-    *,
-    t_final: float = 20.0,
-    dt: float = 1e-3,
-    save_every: int = 10,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis: Optional[rbf.Basis] = None,
-    psi_star=0.0,
-    compensated: bool = False,
-    disturbance="auto",
-) -> Trajectory:
-    """One closed-loop run by fixed-step RK4; returns the trace every `save_every` steps.
-
-    reference: None (the paper's helix), a dict such as {"kind": "hover", "point": [1, -1, 2]}
-    (kinds: helix, hover, step, figure8; see quavjax.reference), or any callable
-    ``reference(t) -> (p_r, dp_r, ddp_r)`` (each (3,)), e.g. a lambda: one that is not a pytree of
-    arrays is compiled in as a constant (a new one compiles anew).
-    Every concrete Params value must lie in its range (quavjax.params.RANGES; ValueError naming
-    the field, the value and the range); NaN is refused.
-    basis: a quavjax.basis.Basis (default: the paper's 16 diagonal centres, width 1).
-    psi_star: the psi* used in L2 (default 0, the Psi = 0 choice of Theorem 1).
-    compensated: Kahan-compensated state update (useful in float32 with small dt).
-    disturbance: "auto" (default: gusts / noise / delay compiled in iff a Params field of theirs
-    is nonzero; all zero = the undisturbed loop, bit for bit; under jit / vmap, where params are
-    traced, "auto" means off: pass True or a Spec there), True, False/None (off, their
-    fields ignored), a dict of disturbance.Spec fields, or a Spec. See quavjax.disturbance.
-    model "full": the cascaded quadrotor of quavjax.full (attitude loop, rotors); its trace of
-    extra states is Trajectory.inner (Inner(plant=FullState, sensor=...), else None).
-    Float dtype: float32, or float64 when jax_enable_x64 is on.
-    """
-    n_steps, setup = check_simulate(params, t_final=t_final, dt=dt, save_every=save_every, model=model, law=law,
-                                    reference=reference, basis=basis, psi_star=psi_star, disturbance=disturbance)
-    return _simulate(
-        params.as_arrays(), setup,
-        dt=float(dt), n_save=n_steps // save_every, save_every=save_every,
-        model=model, law=law, compensated=bool(compensated),
-    )
 
 
 def check_simulate(params, *, t_final=20.0, dt=1e-3, save_every=10, model="intermediary", law="scalar",

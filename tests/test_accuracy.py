@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from quavjax import basis as rbf
-from quavjax import controller, plant, sim
+from quavjax import controller, kernel, plant, sim
 from quavjax.mc import accuracy
 from quavjax.params import broadcast_batch, paper_params
 
@@ -133,7 +133,7 @@ def test_solve_adaptive_matches_fine_rk4():
     sol = adaptive.solve_adaptive(pb, t_final=0.5, rtol=1e-9, n_save=6)
     assert sol.p.shape == (3, 6, 3) and sol.ok.all() and (sol.n_steps > 10).all()
     for i in range(3):
-        tr = sim.simulate(jax.tree.map(lambda a: a[i], pb), t_final=0.5, dt=1e-3, save_every=100)
+        tr = kernel.simulate(jax.tree.map(lambda a: a[i], pb), t_final=0.5, dt=1e-3, save_every=100)
         np.testing.assert_allclose(sol.p[i], np.asarray(tr.p), rtol=0, atol=2e-5)  # float32 run
     with pytest.raises(ValueError, match="solver"):
         adaptive.solve_adaptive(pb, t_final=0.5, solver="euler")

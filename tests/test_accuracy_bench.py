@@ -6,7 +6,7 @@ import sys
 import jax
 import numpy as np
 
-from quavjax import sim
+from quavjax import kernel
 
 BENCH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks"
 sys.path.insert(0, str(BENCH))
@@ -24,7 +24,7 @@ def test_numpy_reference_rk4_agrees_with_quavjax():
         assert pb.kappa1.dtype == np.float64
         for i in range(6):
             p = jax.tree.map(lambda a: a[i], pb)
-            tr = sim.simulate(p, t_final=1.0, dt=1e-2, save_every=10)
+            tr = kernel.simulate(p, t_final=1.0, dt=1e-2, save_every=10)
             # same RK4 on the same equations, both float64: agreement to roundoff
             np.testing.assert_allclose(np.asarray(tr.p), rec[:, :, i], rtol=0, atol=1e-11)
             np.testing.assert_allclose(np.asarray(tr.psi_hat)[-1], rk_psi(draws, i), rtol=1e-10)

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import quavjax as q
-from quavjax import plant, sim
+from quavjax import kernel, plant
 
 angles = st.floats(-math.pi, math.pi, allow_nan=False)
 comp = st.floats(-50.0, 50.0, allow_nan=False)
@@ -92,10 +92,10 @@ def test_vmap_batch_rows_equal_single_runs():
 
 
 def test_compiles_once_for_different_gains():
-    before = sim._simulate._cache_size()
+    before = kernel._simulate._cache_size()
     for k in (3.0, 7.0, 11.0):
         q.simulate(q.paper_params().replace(kappa1=jnp.asarray(k), K=jnp.full(3, k / 10)), t_final=0.5, dt=5e-3, save_every=10)
-    assert sim._simulate._cache_size() - before == 1
+    assert kernel._simulate._cache_size() - before == 1
 
 
 def test_grad_matches_finite_difference():

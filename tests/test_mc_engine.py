@@ -18,7 +18,7 @@ import pytest
 
 import quavjax.mc as mc
 from quavjax.params import Params, field_names
-from quavjax.sim import simulate
+from quavjax.kernel import simulate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 KW = dict(t_final=0.5, dt=0.01, chunk_size=16, block_size=8, progress=False, devices=1)

@@ -9,7 +9,7 @@ import pytest
 from quavjax.analysis import objective as ob
 from quavjax.analysis.worstcase import run_worst_case
 from quavjax.params import broadcast_batch, paper_params
-from quavjax.sim import simulate
+from quavjax.kernel import simulate
 
 T, DT = 2.0, 1e-2
 

@@ -45,7 +45,8 @@ from .. import basis as rbf
 from .. import controller, plant, theory
 from .. import stats
 from ..params import Params, field_names, paper_params
-from ..sim import Setup, check_choice, make_setup, signals_and_rate, simulate, steps_for
+from ..kernel import simulate
+from ..sim import Setup, check_choice, make_setup, signals_and_rate, steps_for
 
 PSI_CHOICES = ("zero", "ridge", "min_c")
 

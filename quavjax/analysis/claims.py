@@ -28,10 +28,10 @@ import numpy as np
 
 from .. import basis as rbf
 from .. import stats
-from ..integrate import make_step
 from ..mc.progress import chunk_feed, make_progress, progress_enabled
 from ..params import broadcast_batch, paper_params
-from ..sim import initial_state, make_setup, signals_and_rate, simulate, steps_for
+from ..kernel import _make_body, _one_sample, simulate
+from ..sim import make_setup, steps_for
 
 __all__ = ["NNActivity", "ClaimsResult", "measure_computation", "measure_amplitude", "measure_activity",
            "run_claims"]
@@ -41,18 +41,19 @@ __all__ = ["NNActivity", "ClaimsResult", "measure_computation", "measure_amplitu
 
 
 def _program(params, setup, *, law, dt, n_steps):
-    def f(t, y):
-        return signals_and_rate(t, y, params, setup, model="intermediary", law=law)[1]
+    """The kernel's loop (quavjax.kernel._one_sample) with no metrics: what simulate and
+    simulate_batch run per sample. Returns its status and fail step."""
+    inf = jnp.asarray(jnp.inf, jnp.result_type(params.kappa1))
+    return _one_sample(params, None, setup, inf, dt=dt, n_steps=n_steps, model="intermediary", law=law, metrics=(),
+                       compensated=False, unroll=1)
 
-    step = make_step(f, dt)
-    y0 = initial_state(params, setup.basis, law)
 
-    def body(carry, _):
-        return step(*carry), None
-
-    carry = (jnp.asarray(0, jnp.int32), y0, jax.tree.map(jnp.zeros_like, y0))
-    (_, y, _), _ = jax.lax.scan(body, carry, None, length=n_steps)
-    return y
+def _one_step(params, setup, *, law, dt):
+    """One step of that loop (its scan body, from y(0)): what XLA's flop estimate is taken of."""
+    inf = jnp.asarray(jnp.inf, jnp.result_type(params.kappa1))
+    init, body, _, _ = _make_body(params, None, setup, dt=dt, n_steps=1, model="intermediary", law=law, metrics=(),
+                                  blowup=inf, compensated=False)
+    return body(init(), None)[0]
 
 
 def measure_computation(counts: Sequence[int] = (16, 64, 256, 1024, 4096), *, n_steps: int = 2000,
@@ -92,7 +93,7 @@ def measure_computation(counts: Sequence[int] = (16, 64, 256, 1024, 4096), *, n_
                 out["out_bytes"][i, j] = ma.output_size_in_bytes
             except Exception:  # memory analysis is backend-dependent
                 pass
-            one = jax.jit(functools.partial(_program, law=law, dt=dt, n_steps=1))
+            one = jax.jit(functools.partial(_one_step, law=law, dt=dt))
             try:
                 ca = one.lower(p, setup).compile().cost_analysis()
                 ca = ca[0] if isinstance(ca, (list, tuple)) else ca

@@ -1,11 +1,11 @@
 """A differentiable per-sample cost: one closed loop scanned with streaming metrics in the carry.
 
 The worst-case search, the gain tuning and the sensitivity analysis all score a run with
-``metrics(params, ctx, cfg)``: it integrates the closed loop of ``quavjax.sim.signals_and_rate``
-with ``quavjax.integrate.make_step`` (RK4) in a ``lax.scan`` whose body is wrapped in
-``jax.checkpoint`` (reverse mode stores only the per-step carry: memory is O(n_steps x state),
-not O(n_steps x RK4 internals)), and accumulates the metrics in the carry, so no trajectory is
-stored. It is differentiable w.r.t. every leaf of ``Params`` and vmappable over a batch
+``metrics(params, ctx, cfg)``: it runs the closed loop through the Monte Carlo table's kernel
+(``quavjax.kernel._one_sample``: RK4 of ``quavjax.sim.signals_and_rate``, per-sample status) with
+the step wrapped in ``jax.checkpoint`` (reverse mode stores only the per-step carry: memory is
+O(n_steps x state), not O(n_steps x RK4 internals)), and accumulates the metrics in the carry
+(one Metric, ``_Objective``), so no trajectory is stored. It is differentiable w.r.t. every leaf of ``Params`` and vmappable over a batch
 (``batch_metrics``). A diverging sample gives non-finite metrics and ``finite = False`` in its
 own row only. Any model of quavjax.sim (intermediary, ideal_attitude, full) and the disturbance
 spec in ``Context.setup`` (gusts, noise, delay; see ``resolve_disturbance``) run through the
@@ -46,10 +46,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import controller, plant, theory
-from ..integrate import make_step
+from ..kernel import _one_sample
 from ..mc.metrics import ultimate_start
+from ..mc.status import STATUS_OK
 from ..params import Params
-from ..sim import Setup, check_choice, initial_state, make_setup, signals_and_rate, steps_for
+from ..sim import Setup, check_choice, make_setup, steps_for
 
 METRICS = (
     "ultimate_e1",
@@ -170,78 +171,77 @@ class _Acc(NamedTuple):
     max_ratio: jnp.ndarray
     sum_thr_ex: jnp.ndarray
     sum_tilt_ex: jnp.ndarray
+    L2_0: jnp.ndarray  # L2(0), captured at k = 0 (the envelope's start)
+    a: jnp.ndarray  # a of (3.26), 1 where a <= 0 (the ratio is then reported NaN)
+    c: jnp.ndarray  # c of (3.26)
 
 
-def _rollout(params: Params, ctx: Context, cfg: SimConfig) -> Metrics:
-    setup = ctx.setup
-    dt, n = cfg.dt, cfg.n_steps
-    k_ult = ultimate_start(n)  # first sample of the last 25 %, as the table's ultimate_e1
-    dtype = jnp.result_type(params.kappa1)
+@dataclasses.dataclass(frozen=True)
+class _Objective:
+    """The objective's quantities as one Metric of the kernel (quavjax.mc.metrics protocol):
+    ctx.extras is the objective's Context (sup_eps, limits, psi_star in its setup)."""
 
-    def sig_at(t, y):
-        return signals_and_rate(t, y, params, setup, model=cfg.model, law=cfg.law)
+    name = "objective"
 
-    step = make_step(lambda t, y: sig_at(t, y)[1], dt)
-    y0 = initial_state(params, setup.basis, cfg.law, model=cfg.model, setup=setup)
-    L2_0 = sig_at(jnp.zeros((), dtype), y0)[0].L2
-    a = theory.rate_a(params.kappa1, params.kappa2, params.beta)
-    c = theory.constant_c(setup.psi_star, ctx.sup_eps, params.beta, params.gamma)
-    a_ok = a > 0
-    a_safe = jnp.where(a_ok, a, 1.0)
+    def init(self, sig, y, ctx):
+        p, oc = ctx.params, ctx.extras
+        zero = jnp.zeros((), jnp.result_type(p.kappa1))
+        a = theory.rate_a(p.kappa1, p.kappa2, p.beta)
+        c = theory.constant_c(oc.setup.psi_star, oc.sup_eps, p.beta, p.gamma)
+        return _Acc(zero, zero, zero, zero, zero, zero, jnp.full((), -jnp.inf, zero.dtype), zero, zero, zero,
+                    jnp.where(a > 0, a, 1.0), c)
 
-    def update(acc: _Acc, k, y):
-        t = k.astype(dtype) * dt
-        sig = sig_at(t, y)[0]
+    def update(self, acc: _Acc, k, t, sig, y, ctx):
+        oc = ctx.extras
         e1sq = jnp.sum(sig.e1 * sig.e1)
         e1n = _safe_sqrt(e1sq)
         tilt = _tilt_of(sig.accel_in)  # the realised input, as the table's max_tilt
-        env = theory.envelope(t, L2_0, a_safe, c)  # (3.27)
-        ratio = sig.L2 / env
-        thr_ex = jax.nn.relu(sig.thrust / ctx.thrust_limit - 1.0) ** 2
-        tilt_ex = jax.nn.relu(tilt - ctx.tilt_limit) ** 2
+        L2_0 = jnp.where(k == 0, sig.L2, acc.L2_0)
+        ratio = sig.L2 / theory.envelope(t, L2_0, acc.a, acc.c)  # (3.27)
+        thr_ex = jax.nn.relu(sig.thrust / oc.thrust_limit - 1.0) ** 2
+        tilt_ex = jax.nn.relu(tilt - oc.tilt_limit) ** 2
         return _Acc(
             acc.sum_e1sq + e1sq,
             jnp.maximum(acc.max_e1, e1n),
-            jnp.where(k >= k_ult, jnp.maximum(acc.ult_e1, e1n), acc.ult_e1),
+            jnp.where(k >= ultimate_start(ctx.n_steps), jnp.maximum(acc.ult_e1, e1n), acc.ult_e1),
             jnp.maximum(acc.max_thrust, sig.thrust),
             acc.sum_Usq + jnp.sum(sig.U * sig.U),
             jnp.maximum(acc.max_tilt, tilt),
             jnp.maximum(acc.max_ratio, ratio),
             acc.sum_thr_ex + thr_ex,
             acc.sum_tilt_ex + tilt_ex,
+            L2_0, acc.a, acc.c,
         )
 
-    def body(carry, _):
-        k, y, comp, acc = carry
-        acc = update(acc, k, y)
-        k, y, comp = step(k, y, comp)
-        return (k, y, comp, acc), None
+    def finalize(self, acc: _Acc, ctx):
+        p = ctx.params
+        cnt = ctx.n_steps + 1.0
+        a_ok = theory.rate_a(p.kappa1, p.kappa2, p.beta) > 0
+        return dict(
+            ultimate_e1=acc.ult_e1,
+            rms_e1=_safe_sqrt(acc.sum_e1sq / cnt),
+            max_e1=acc.max_e1,
+            max_thrust=acc.max_thrust,
+            effort=_safe_sqrt(acc.sum_Usq / cnt),
+            max_tilt=acc.max_tilt,
+            max_L2_over_envelope=jnp.where(a_ok, acc.max_ratio, jnp.nan),
+            thrust_excess=acc.sum_thr_ex / cnt,
+            tilt_excess=acc.sum_tilt_ex / cnt,
+        )
 
-    if cfg.checkpoint:
-        body = jax.checkpoint(body, prevent_cse=False)  # inside scan: CSE is safe and faster
-    zero = jnp.zeros((), dtype)
-    acc0 = _Acc(zero, zero, zero, zero, zero, zero, jnp.full((), -jnp.inf, dtype), zero, zero)
-    carry0 = (jnp.asarray(0, jnp.int32), y0, jax.tree.map(jnp.zeros_like, y0), acc0)
-    (k, y, _, acc), _ = jax.lax.scan(body, carry0, None, length=n)
-    acc = update(acc, k, y)  # the final sample t = t_final
-    cnt = n + 1.0
-    vals = dict(
-        ultimate_e1=acc.ult_e1,
-        rms_e1=_safe_sqrt(acc.sum_e1sq / cnt),
-        max_e1=acc.max_e1,
-        max_thrust=acc.max_thrust,
-        effort=_safe_sqrt(acc.sum_Usq / cnt),
-        max_tilt=acc.max_tilt,
-        max_L2_over_envelope=jnp.where(a_ok, acc.max_ratio, jnp.nan),
-        thrust_excess=acc.sum_thr_ex / cnt,
-        tilt_excess=acc.sum_tilt_ex / cnt,
-    )
-    # NaN-safe: a run whose state went non-finite is flagged (max() can hide a NaN step)
-    state_ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(y)]))
+
+def _rollout(params: Params, ctx: Context, cfg: SimConfig) -> Metrics:
+    """The objective of one closed loop: the kernel's RK4 loop (quavjax.kernel._one_sample, as the
+    Monte Carlo table) with the _Objective metric, the step checkpointed when cfg.checkpoint."""
+    dtype = jnp.result_type(params.kappa1)
+    out = _one_sample(params, ctx, ctx.setup, jnp.asarray(jnp.inf, dtype), dt=cfg.dt, n_steps=cfg.n_steps,
+                      model=cfg.model, law=cfg.law, metrics=(_Objective(),), compensated=False, unroll=1,
+                      checkpoint=cfg.checkpoint)
+    vals = {m: out[m] for m in METRICS}
+    # a run whose state or signals went non-finite is flagged (max() can hide a NaN step), its row NaN
     core = jnp.stack([vals[m] for m in METRICS if m != "max_L2_over_envelope"])
-    finite = jnp.logical_and(state_ok, jnp.all(jnp.isfinite(core)))
-    bad = jnp.logical_not(finite)
-    vals = {m: jnp.where(bad, jnp.nan, v) for m, v in vals.items()}
+    finite = (out["status"] == STATUS_OK) & jnp.all(jnp.isfinite(core))
+    vals = {m: jnp.where(finite, v, jnp.nan) for m, v in vals.items()}
     return Metrics(**vals, finite=finite.astype(dtype))
 
 

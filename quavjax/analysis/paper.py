@@ -19,7 +19,7 @@ from .. import basis as rbf
 from ..choices import choices_in_force
 from ..params import Params, field_names, paper_params
 from ..reference import describe, make_reference
-from ..sim import Trajectory, simulate
+from ..kernel import Trajectory, simulate
 
 LAWS = ("scalar", "matrix")
 MODELS = ("intermediary", "ideal_attitude", "full")

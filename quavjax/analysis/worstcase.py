@@ -39,7 +39,8 @@ import optax
 
 from ..mc.progress import make_progress, part_length, progress_enabled
 from ..params import Params, paper_params
-from ..sim import check_choice, simulate
+from ..kernel import simulate
+from ..sim import check_choice
 from . import objective as ob
 
 WORST_CASE_METRICS = ("ultimate_e1", "max_L2_over_envelope", "max_thrust", "rms_e1", "max_e1",

@@ -301,7 +301,7 @@ def _nominal(ctx: Context) -> Output:
     from quavjax.analysis.paper import trajectory_facts
     from quavjax.reference import describe
     from quavjax.report import nominal as rn
-    from quavjax.sim import simulate
+    from quavjax.kernel import simulate
 
     kw = ctx.sim_kwargs()
     tr = simulate(ctx.params, **kw)

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import controller, plant, sim
+from .. import controller, kernel, plant, sim
 from ..integrate import rk4_step
 from ..params import Params, field_names
 
@@ -105,13 +105,13 @@ def _take(host: dict, idx, dtype) -> Params:
 def _positions(sub: Params, *, t_final, dt, save_every, model, law, reference, basis, compensated, disturbance=None):
     """(k, T, 3) positions of the RK4 runs of the subsample, every `save_every` steps.
 
-    One `sim.simulate` call per sample (its jit cache serves them all): simulate validates its
+    One `kernel.simulate` call per sample (its jit cache serves them all): simulate validates its
     arguments on the host, so it is looped over, not vmapped."""
     k = int(np.shape(sub.kappa1)[0])
     out = []
     for i in range(k):
         p = jax.tree.map(lambda a: a[i], sub)
-        tr = sim.simulate(
+        tr = kernel.simulate(
             p, t_final=t_final, dt=dt, save_every=save_every, model=model, law=law,
             reference=reference, basis=basis, compensated=compensated, disturbance=disturbance,
         )

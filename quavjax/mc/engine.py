@@ -42,158 +42,20 @@ import numpy as np
 from .. import _meta, _xla
 from .. import basis as rbf
 from .. import controller, plant, sim
-from ..integrate import kahan_add, rk4_increment
 from ..params import VECTOR_FIELDS, Params, check_params, field_names
 from ..reference import describe
 from . import metrics as metrics_mod
 from . import shared_step, store
 from .. import disturbance as dist_mod
-from .metrics import Ctx
+from ..kernel import _one_sample
 from .progress import Progress
 from .results import Results, TraceParts, param_columns
 
-from .status import STATUS_DIVERGED, STATUS_NAMES, STATUS_NONFINITE, STATUS_OK
+from .status import STATUS_NAMES
 INTEGRATORS = ("rk4", "dopri5")
 DEFAULT_CHUNK = 16384
 
 _MODELS = tuple(plant.MODELS)  # intermediary, ideal_attitude, full
-
-
-# --- the per-sample kernel -------------------------------------------------------------------
-
-
-def _tree_where(c, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
-
-
-def _all_finite(tree) -> jnp.ndarray:
-    """True if every leaf is finite (one isfinite of a sum: NaN and inf propagate through it)."""
-    leaves = [jnp.sum(x) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
-    return jnp.isfinite(sum(leaves[1:], leaves[0]))
-
-
-def _max_abs(tree) -> jnp.ndarray:
-    leaves = [jnp.max(jnp.abs(x)) for x in jax.tree.leaves(tree)]
-    return functools.reduce(jnp.maximum, leaves)
-
-
-def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compensated):
-    """The scan body of one sample: (carry) -> (carry, (sig_k, k)) and the final-state update."""
-    ctx = Ctx(p, ex, dt, n_steps)
-    dtype = jnp.result_type(p.kappa1)
-    # disturbances: per-run constants here, one frame of values per step (disturbance.advance)
-    prep = dist_mod.prepare(p, setup.disturbance, dt)
-
-    def rate(t, y, stage=None):
-        return sim.signals_and_rate(t, y, p, setup, model=model, law=law, stage=stage)
-
-    def f(t, y, stage=None):
-        return rate(t, y, stage)[1]
-
-    def update_metrics(mc, k, t, sig, y, ok):
-        new = tuple(m.update(c, k, t, sig, y, ctx) for m, c in zip(metrics, mc))
-        return _tree_where(ok, new, mc)
-
-    def observe(k, y, mc, status, stage=None):
-        """Signals of state k fed to the metrics (while the sample is ok), and its rate k1."""
-        t = k.astype(dtype) * dt
-        sig, k1 = rate(t, y, stage)
-        active = status == STATUS_OK
-        # finiteness of the rate (computed anyway) stands for the signals: checking every
-        # signal would keep signals no metric uses (arcsin, arctan of the attitude) alive
-        sig_ok = _all_finite(k1)
-        return t, sig, k1, active, sig_ok, update_metrics(mc, k, t, sig, y, active & sig_ok)
-
-    def body(carry, _):
-        k, y, comp, mc, status, fstep, dc = carry
-        frame, dc = dist_mod.advance(prep, dc, k, p, dt)
-        t, sig, k1, active, sig_ok, mc = observe(k, y, mc, status, dist_mod.stage(frame, 0))
-        dy = rk4_increment(dist_mod.later_stages(f, frame), t, y, dt, k1=k1)  # RK4 from the k1 already evaluated
-        if compensated:
-            y_new, comp_new = kahan_add(y, comp, dy)
-        else:
-            y_new, comp_new = jax.tree.map(jnp.add, y, dy), comp
-        y_ok = _all_finite(y_new)
-        small = _max_abs(y_new) <= blowup
-        code = jnp.where(~sig_ok | ~y_ok, STATUS_NONFINITE, jnp.where(small, STATUS_OK, STATUS_DIVERGED))
-        fail_now = active & (code != STATUS_OK)
-        status = jnp.where(fail_now, code, status).astype(jnp.int32)
-        fstep = jnp.where(fail_now, jnp.where(sig_ok, k + 1, k), fstep).astype(jnp.int32)
-        keep = status == STATUS_OK
-        y = _tree_where(keep, y_new, y)
-        comp = _tree_where(keep, comp_new, comp)
-        return (k + 1, y, comp, mc, status, fstep, dc), sig
-
-    def final(carry):
-        k, y, comp, mc, status, fstep, dc = carry
-        _, sig, _, active, sig_ok, mc = observe(k, y, mc, status)
-        fail_now = active & ~sig_ok
-        status = jnp.where(fail_now, STATUS_NONFINITE, status).astype(jnp.int32)
-        fstep = jnp.where(fail_now, k, fstep).astype(jnp.int32)
-        return (k, y, comp, mc, status, fstep, dc), sig
-
-    def init():
-        y0 = sim.initial_state(p, setup.basis, law, model=model, setup=setup)
-        # init gets zeros of the right shapes (it must not count state 0: update does)
-        shapes = jax.eval_shape(lambda y: rate(jnp.zeros((), dtype), y)[0], y0)
-        sig_z = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-        mc0 = tuple(m.init(sig_z, y0, ctx) for m in metrics)
-        zero = jnp.zeros((), jnp.int32)
-        dc0 = dist_mod.init_carry(prep, p, zero, dt, model=model)
-        return (zero, y0, jax.tree.map(jnp.zeros_like, y0), mc0, zero, zero - 1, dc0)
-
-    return init, body, final, ctx
-
-
-def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compensated, unroll, every=None,
-                record=None):
-    """One sample's metrics, status and fail step; with ``every``, also record(sig, y) of the
-    states 0, every, 2 every, ..., n_steps (the same steps: an outer scan of inner scans whose
-    body is the table pass's scan body)."""
-    init, body, final, ctx = _make_body(
-        p, ex, setup, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
-        blowup=blowup, compensated=compensated,
-    )
-
-    def step(carry, _):
-        return body(carry, _)[0], None
-
-    recs = None
-    if every is None:
-        carry, _ = jax.lax.scan(step, init(), None, length=n_steps, unroll=unroll)
-    else:
-        dtype = jnp.result_type(p.kappa1)
-
-        def rec_of(k, y):
-            return record(sim.signals_and_rate(k.astype(dtype) * dt, y, p, setup, model=model, law=law)[0], y)
-
-        # the records are computed beside the stepping loop from the carried states, so the loop
-        # body is the table pass's body op for op (XLA fuses, and so rounds, it the same way)
-        if every == 1:  # an inner loop of one step would be inlined into the outer body: emit states
-            carry, (ks, ys) = jax.lax.scan(lambda c, _: (step(c, _)[0], (c[0], c[1])), init(), None,
-                                           length=n_steps, unroll=unroll)
-            recs = jax.vmap(rec_of)(ks, ys)
-        else:
-            def outer(carry, _):
-                rec = rec_of(carry[0], carry[1])
-                carry, _ = jax.lax.scan(step, carry, None, length=every, unroll=unroll)
-                return carry, rec
-
-            carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
-    carry, sig = final(carry)
-    _, y, _, mc, status, fstep, _ = carry
-    out = {}
-    for m, c in zip(metrics, mc):
-        for key, val in m.finalize(c, ctx).items():
-            if key in out or key in ("status", "fail_step"):
-                raise ValueError(f"metrics: output column {key!r} is produced twice")
-            out[key] = jnp.asarray(val)
-    out["status"] = status
-    out["fail_step"] = fstep
-    if every is None:
-        return out
-    recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, record(sig, y))
-    return out, recs
 
 
 _STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", "block", "integrator", "max_steps",

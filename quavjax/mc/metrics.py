@@ -30,21 +30,15 @@ cos(phi) cos(theta) for the tilt (arccos at the end).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar, NamedTuple, Optional, Protocol, runtime_checkable
+from typing import Any, ClassVar, Optional, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from ..kernel import Ctx  # noqa: F401  (re-exported: the Metric protocol's context)
 from ..sim import Signals, State
-
-
-class Ctx(NamedTuple):
-    params: Any  # this sample's Params
-    extras: Any  # this sample's extras pytree, or None
-    dt: float  # static
-    n_steps: int  # static
 
 
 @runtime_checkable

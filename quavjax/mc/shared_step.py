@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from .. import sim
 from ..integrate import dense_eval, dopri5_step
-from .metrics import Ctx
+from ..kernel import Ctx
 from .status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK, STATUS_UNFINISHED
 
 SAFETY, FAC_MIN, FAC_MAX = 0.9, 0.2, 10.0  # step controller (Hairer's dopri5 defaults)

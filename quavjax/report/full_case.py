@@ -100,7 +100,7 @@ def _full_extras(tr, params):
 
 def _requirement(params, dt_fine, t_window):
     """What following the ideal_attitude trajectory of the floored case asks of the rotors."""
-    from ..sim import simulate
+    from ..kernel import simulate
 
     floored = params.replace(uz_min=np.asarray(0.0))
     tr = simulate(floored, model="ideal_attitude", t_final=t_window, dt=dt_fine, save_every=1)
@@ -149,7 +149,7 @@ def measure(*, t_final: float = 20.0, dt: float = 1e-3, dtypes=("float32", "floa
     import jax
 
     from ..params import paper_params
-    from ..sim import simulate
+    from ..kernel import simulate
 
     base = paper_params() if params is None else params
     kw = dict(t_final=t_final, dt=dt, save_every=10)
