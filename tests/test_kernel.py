@@ -1,0 +1,96 @@
+"""One kernel (issue 11): simulate, simulate_batch's table and traces, and the analyses' objective
+all run quavjax.kernel._one_sample, so they agree: a simulate trace is the table sample's trace
+(to the rounding of vmapped code), a failed run is flagged the same way in both, and the
+objective's quantities are the table's columns of the same names."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quavjax.mc as mc
+from quavjax import kernel
+from quavjax.analysis import objective as ob
+from quavjax.params import Params, broadcast_batch, field_names, paper_params
+from quavjax.sim import make_setup
+
+T, DT = 0.5, 0.01
+
+
+def _batch(n=6, seed=4):
+    spec = {"fields": {"kappa1": {"kind": "uniform", "low": 2, "high": 20},
+                       "K": {"kind": "uniform", "low": 0, "high": 1},
+                       "p0": {"kind": "uniform", "low": -1, "high": 1}}}
+    return mc.sample(spec, n, seed=seed)
+
+
+def _row(batch, i):
+    return Params(**{f: np.asarray(getattr(batch, f))[i] for f in field_names()})
+
+
+# rtol: float32 rounding, amplified along the run; the full model's fast attitude loop (and this
+# batch's violent climbs, p_z ~ 90 m) amplifies it most
+@pytest.mark.parametrize("model,rtol", [("intermediary", 2e-5), ("ideal_attitude", 2e-5), ("full", 1e-4)])
+def test_simulate_trace_is_the_batch_samples_trace(model, rtol):
+    b = _batch()
+    res = mc.simulate_batch(b, t_final=T, dt=DT, model=model, save_traces=[1, 4], trace_every=5, block_size=8,
+                            progress=False, devices=1)
+    tr_b = res.traces
+    for j, i in enumerate(tr_b["sample_index"]):
+        tr = kernel.simulate(_row(b, int(i)), t_final=T, dt=DT, save_every=5, model=model)
+        assert int(tr.status) == 0 and int(tr.fail_step) == -1 == int(tr_b["fail_step"][j])
+        np.testing.assert_allclose(np.asarray(tr.t), tr_b["t"], rtol=1e-6)
+        for key, mine in (("p", tr.p), ("e1", tr.e1), ("L2", tr.L2), ("thrust", tr.thrust),
+                          ("adapt", tr.adapt_norm), ("nn_term", tr.nn_term), ("Uz", tr.U[:, 2])):
+            np.testing.assert_allclose(np.asarray(mine), tr_b[key][j], rtol=rtol, atol=1e-6, err_msg=key)
+        # and the table row of that sample is a reduction of the same states
+        e = np.linalg.norm(np.asarray(tr.e1, np.float64), axis=1)
+        assert res.row(int(i))["final_e1"] == pytest.approx(e[-1], rel=rtol, abs=1e-7)
+
+
+def test_simulate_flags_a_failed_run_as_the_table_does():
+    """A run that overflows: simulate's status / fail_step are the table's (blowup = inf there
+    too), its records before fail_step are finite and from fail_step on NaN (not the frozen
+    state, which would read as a bounded run)."""
+    p = paper_params().replace(K=(-900.0, -900.0, -900.0))  # outside RANGES: the kernel directly
+    setup = make_setup()
+    n_steps, every = 200, 10
+    tr = kernel._simulate(p.as_arrays(), setup, dt=DT, n_steps=n_steps, save_every=every, model="intermediary",
+                          law="scalar", compensated=False)
+    res = mc.simulate_batch(broadcast_batch(p, 2), t_final=n_steps * DT, dt=DT, blowup=float("inf"),
+                            metrics=["final_e1"], progress=False, devices=1, block_size=8)
+    assert int(tr.status) == 2 == int(res.table["status"][0])
+    fs = int(tr.fail_step)
+    assert 0 < fs < n_steps and fs == int(res.table["fail_step"][0])
+    steps = np.arange(n_steps // every + 1) * every
+    assert np.all(np.isfinite(np.asarray(tr.p)[steps < fs]))
+    assert np.all(np.isnan(np.asarray(tr.p)[steps >= fs])) and np.all(np.isnan(np.asarray(tr.L2)[steps >= fs]))
+
+
+def test_objective_is_the_tables_columns():
+    """The objective (one Metric of the kernel) and the table's metrics of the same names: the
+    same loop, so they agree to the rounding of differently fused reductions."""
+    b = _batch(8, seed=9)
+    cfg = ob.SimConfig(t_final=T, dt=DT, checkpoint=False)
+    m = ob.batch_metrics(b.as_arrays(), ob.make_context(), cfg)
+    res = mc.simulate_batch(b, t_final=T, dt=DT, metrics=["ultimate_e1", "rms_e1", "max_e1", "max_thrust", "max_tilt"],
+                            progress=False, devices=1, block_size=8)
+    for name in ("ultimate_e1", "rms_e1", "max_e1", "max_thrust", "max_tilt"):
+        np.testing.assert_allclose(np.asarray(getattr(m, name)), res.table[name], rtol=1e-5, err_msg=name)
+    assert np.all(np.asarray(m.finite) == 1.0)
+
+
+def test_objective_checkpoint_changes_nothing_but_memory():
+    p = paper_params().as_arrays()
+    ctx = ob.make_context(sup_eps=0.5, thrust_limit=8.0, tilt_limit=0.5)
+    vals, grads = [], []
+    for ck in (False, True):
+        cfg = ob.SimConfig(t_final=T, dt=DT, checkpoint=ck)
+        f = lambda q: ob.cost(ob.metrics(q, ctx, cfg), ob.make_weights())  # noqa: E731
+        vals.append(float(f(p)))
+        grads.append(jax.grad(f)(p))
+    assert vals[0] == pytest.approx(vals[1], rel=1e-6)
+    for a, c in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-4, atol=1e-7)
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads[1]))
+    assert float(jnp.abs(grads[1].kappa1)) > 0  # the gradient reaches the gains through the loop
