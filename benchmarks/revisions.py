@@ -50,7 +50,7 @@ else:
     run = lambda: g(pa).kappa1
 t0 = time.perf_counter(); jax.block_until_ready(run()); first = time.perf_counter() - t0
 walls = []
-for _ in range(3):
+for _ in range(7):
     t0 = time.perf_counter(); jax.block_until_ready(run()); walls.append(time.perf_counter() - t0)
 print(json.dumps({{"quavjax": qj.__file__, "first": first, "warm": min(walls)}}))
 '''
@@ -88,7 +88,7 @@ def main(argv=None):
         rows.append(f"| {name} | {mo:.3f} | {mn:.3f} | {mn / mo:.2f} | {spread:.2f} |")
     text = "\n".join([
         f"old = {a.old}, new = {a.new}; median of {a.repeats} interleaved fresh processes, each the best of "
-        "3 warm calls",
+        "7 warm calls",
         "",
         "| workload | old [s] | new [s] | new / old | max/min within a tree |",
         "|---|---|---|---|---|",

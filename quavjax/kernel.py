@@ -204,18 +204,18 @@ class Trajectory(NamedTuple):
     fail_step: Any = None  # () int32: the step whose state failed, -1 if none
 
 
-def _trajectory_record(sig, y):
-    return {"p": y.p, "v": y.v, "adapt": y.adapt, "inner": y.inner, **sig._asdict()}
-
-
 @functools.partial(jax.jit, static_argnames=("dt", "n_steps", "save_every", "model", "law", "compensated"))
 def _simulate(params, setup, *, dt, n_steps, save_every, model, law, compensated):
-    out, rec = _one_sample(params, None, setup, jnp.asarray(jnp.inf, jnp.result_type(params.kappa1)), dt=dt,
-                           n_steps=n_steps, model=model, law=law, metrics=(), compensated=compensated, unroll=1,
-                           every=save_every, record=_trajectory_record)
+    inf = jnp.asarray(jnp.inf, jnp.result_type(params.kappa1))
+    # the loop records the states only; their signals are evaluated after it, all at once (in the
+    # loop they would cost a serial evaluation per record: twice the run's time on one sample)
+    out, ys = _one_sample(params, None, setup, inf, dt=dt, n_steps=n_steps, model=model, law=law, metrics=(),
+                          compensated=compensated, unroll=1, every=save_every, record=lambda sig, y: y)
     n_rec = n_steps // save_every + 1
     steps = jnp.arange(n_rec) * save_every
-    # a failed sample's state is frozen at its last good value: its records from the failed step on are NaN
+    t = steps.astype(inf.dtype) * dt  # the times the kernel evaluates the states at (k dt)
+    sig = jax.vmap(lambda ti, yi: sim.signals_and_rate(ti, yi, params, setup, model=model, law=law)[0])(t, ys)
+    # a failed run's state is frozen at its last good value: its records from the failed step on are NaN
     bad = (out["status"] != STATUS_OK) & (steps >= out["fail_step"])
 
     def mask(a):
@@ -223,15 +223,13 @@ def _simulate(params, setup, *, dt, n_steps, save_every, model, law, compensated
             return a
         return jnp.where(bad.reshape((n_rec,) + (1,) * (a.ndim - 1)), jnp.nan, a)
 
-    rec = jax.tree.map(mask, rec)
-    dtype = jnp.result_type(params.kappa1)
+    ys, sig = jax.tree.map(mask, (ys, sig))
     scalar = law == "scalar"
     return Trajectory(
-        t=steps.astype(dtype) * dt, p=rec["p"], v=rec["v"], e1=rec["e1"], e2=rec["e2"], chi=rec["chi"], U=rec["U"],
-        accel_in=rec["accel_in"], thrust=rec["thrust"], attitude=rec["attitude"],
-        psi_hat=rec["adapt"] if scalar else None, W=None if scalar else rec["adapt"],
-        adapt_norm=rec["adapt_norm"], S=rec["S"], nn_term=rec["nn_term"], L2=rec["L2"],
-        inner=rec["inner"] if isinstance(rec["inner"], sim.Inner) else None,
+        t=t, p=ys.p, v=ys.v, e1=sig.e1, e2=sig.e2, chi=sig.chi, U=sig.U, accel_in=sig.accel_in, thrust=sig.thrust,
+        attitude=sig.attitude, psi_hat=ys.adapt if scalar else None, W=None if scalar else ys.adapt,
+        adapt_norm=sig.adapt_norm, S=sig.S, nn_term=sig.nn_term, L2=sig.L2,
+        inner=ys.inner if isinstance(ys.inner, sim.Inner) else None,
         status=out["status"], fail_step=out["fail_step"],
     )
 
