@@ -63,23 +63,17 @@ def attitude_from_U(U: jnp.ndarray, yaw) -> jnp.ndarray:
     return jnp.stack([phi, theta, yaw + 0.0 * phi])
 
 
-def shaped_command(U: jnp.ndarray, params):
-    """(attitude (3,), thrust ()): (5.3) = (4.1) and (3.3) realising U, shaped by the optional
-    floor on the vertical demand (uz_min), the tilt limit (tilt_max) and the thrust limit
-    (thrust_max). The ideal_attitude model applies it; the full model's attitude loop tracks it."""
-    U = jnp.stack([U[0], U[1], jnp.maximum(U[2], params.uz_min)])
-    att = attitude_from_U(U, params.yaw)
-    up = jnp.minimum(thrust(U, params.m), params.thrust_max)
-    lim = params.tilt_max
-    return jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]]), up
-
-
 def realised_input(model: str, U: jnp.ndarray, params):
     """What the plant actually receives for a requested U: (accel (3,), thrust (), attitude (3,))."""
     if model == "intermediary":
         return U, thrust(U, params.m), attitude_from_U(U, params.yaw)
     if model == "ideal_attitude":
-        att, up = shaped_command(U, params)
+        U = U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
+        att = attitude_from_U(U, params.yaw)
+        up = thrust(U, params.m)
+        up = jnp.minimum(up, params.thrust_max)
+        lim = params.tilt_max
+        att = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])
         return body_z(att) * up / params.m, up, att
     if model == "full":
         raise ValueError("model 'full' has attitude states: its realised input comes from quavjax.full.realise")

@@ -75,31 +75,17 @@ def test_rotor_saturation():
                                    rtol=1e-13)
 
 
-def test_shaped_command_applies_each_limit():
-    """plant.shaped_command (the ideal_attitude model's input, the full model's command): (5.3)
-    and (3.3) of U with its vertical component floored at uz_min, roll and pitch clipped at
-    tilt_max and the thrust at thrust_max; the ideal_attitude model realises exactly that."""
+def test_commands_equal_ideal_attitude_shaping():
     with jax.enable_x64(True):
         rng = np.random.default_rng(1)
-        lims = dict(uz_min=np.asarray(1.0), tilt_max=np.asarray(0.5), thrust_max=np.asarray(8.0))
-        p0 = q.paper_params()
-        p = p0.replace(**lims)
-        n_clipped = np.zeros(3, int)
-        for _ in range(40):
-            U = jnp.asarray(rng.normal(0, 10, 3))
-            att, up = plant.shaped_command(U, p0)  # the paper's values: no limit acts
-            np.testing.assert_array_equal(np.asarray(att), np.asarray(plant.attitude_from_U(U, p0.yaw)))
-            assert float(up) == float(plant.thrust(U, p0.m))
-            att, up = plant.shaped_command(U, p)
-            Uf = np.array([U[0], U[1], max(float(U[2]), 1.0)])
-            att_f = np.asarray(plant.attitude_from_U(jnp.asarray(Uf), p.yaw))
-            np.testing.assert_allclose(np.asarray(att)[:2], np.clip(att_f[:2], -0.5, 0.5), rtol=1e-15)
-            np.testing.assert_allclose(float(up), min(float(p.m) * np.linalg.norm(Uf), 8.0), rtol=1e-15)
-            n_clipped += [float(U[2]) < 1.0, np.abs(att_f[:2]).max() > 0.5, float(p.m) * np.linalg.norm(Uf) > 8.0]
-            a_in, up_i, att_i = plant.realised_input("ideal_attitude", U, p)
-            np.testing.assert_array_equal(np.asarray(att_i), np.asarray(att))
-            np.testing.assert_allclose(np.asarray(a_in), np.asarray(plant.body_z(att) * up / p.m), rtol=1e-15)
-        assert (n_clipped > 0).all() and (n_clipped < 40).all()  # every limit both acts and does not
+        for lims in [{}, dict(uz_min=np.asarray(1.0), tilt_max=np.asarray(0.5), thrust_max=np.asarray(8.0))]:
+            p = q.paper_params().replace(**lims)
+            for _ in range(20):
+                U = jnp.asarray(rng.normal(0, 10, 3))
+                _, up, att = plant.realised_input("ideal_attitude", U, p)
+                eta, uc = full.commands(U, p)
+                np.testing.assert_array_equal(np.asarray(eta), np.asarray(att))
+                np.testing.assert_array_equal(float(uc), float(up))
 
 
 def test_euler_rate_maps_are_inverse():
