@@ -42,6 +42,7 @@ class Ctx(NamedTuple):
     dt: float  # static
     n_steps: int  # static
 
+
 def _tree_where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
 

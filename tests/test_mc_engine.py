@@ -68,11 +68,14 @@ def test_metrics_match_a_stored_trajectory(batch, res):
             "rms_e1": np.sqrt(np.mean(e**2)), "max_e1": e.max(), "final_e1": e[-1],
             "max_e1_after": e[25:].max(),  # settle time default: half the horizon
             "ultimate_e1": e[-13:].max(),  # last 25 % of 50 steps: states 38..50
+            "ultimate_rms_e1": np.sqrt(np.mean(e[-13:] ** 2)),
+            "max_nn": np.abs(np.asarray(tr.nn_term)).max(),
             "max_U": np.linalg.norm(np.asarray(tr.U), axis=1).max(),
             "max_thrust": np.asarray(tr.thrust).max(), "max_L2": np.asarray(tr.L2).max(),
             "max_adapt": np.abs(np.asarray(tr.adapt_norm)).max(),
             "max_tilt": np.arccos(np.min(tr.accel_in[:, 2] / np.linalg.norm(np.asarray(tr.accel_in), axis=1))),
         }
+        assert set(exp) | {"time_uz_nonpos", "settling_time"} == set(res.metric_names)  # every default metric
         for k, v in exp.items():
             assert row[k] == pytest.approx(float(v), rel=2e-5, abs=1e-6), k
         assert row["time_uz_nonpos"] == pytest.approx(0.01 * np.sum(np.asarray(tr.U)[:-1, 2] <= 0), abs=1e-6)

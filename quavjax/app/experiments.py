@@ -291,7 +291,7 @@ def _paper(ctx: Context) -> Output:
 
 @analysis(
     "nominal",
-    needs=("quavjax.sim:simulate", "quavjax.analysis.paper:trajectory_facts", "quavjax.report.nominal:section"),
+    needs=("quavjax.kernel:simulate", "quavjax.analysis.paper:trajectory_facts", "quavjax.report.nominal:section"),
     description="one closed loop with the configured model, law, reference and basis",
 )
 def _nominal(ctx: Context) -> Output:

@@ -11,7 +11,8 @@ Layout of one call:
   dtype, XLA version and machine): every block runs the same compiled code. Traces of chosen
   and worst samples are re-run by that same program on their own block (bits checked).
 
-Per sample, the scan carry holds (k, y, Kahan term, metric carries, status, fail step, the
+Per sample (quavjax/kernel.py, ``_one_sample``: the loop simulate runs too), the scan carry
+holds (k, y, Kahan term, metric carries, status, fail step, the
 disturbance carry of quavjax.disturbance's fast path: () when no disturbance is on). In step
 k the RK4 first stage evaluates ``sim.signals_and_rate(t_k, y_k)``; the same Signals feed the
 metrics (no second evaluation). After a failure the sample's state is frozen at its last good
