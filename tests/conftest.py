@@ -38,8 +38,10 @@ def cache_env(tmp_path_factory):
 SLOW_FIRST = (
     "test_xla_settings.py",
     "test_full_app.py",
-    "test_gpu_bench.py",
     "test_campaign.py",
+    "test_gpu_bench.py",
+    "test_kernel.py",
+    "test_disturbance.py",
     "test_mc_engine.py",
 )
 
