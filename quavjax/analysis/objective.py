@@ -5,11 +5,12 @@ The worst-case search, the gain tuning and the sensitivity analysis all score a 
 (``quavjax.kernel._one_sample``: RK4 of ``quavjax.sim.signals_and_rate``, per-sample status) with
 the step wrapped in ``jax.checkpoint`` (reverse mode stores only the per-step carry: memory is
 O(n_steps x state), not O(n_steps x RK4 internals)), and accumulates the metrics in the carry
-(one Metric, ``_Objective``), so no trajectory is stored. It is differentiable w.r.t. every leaf of ``Params`` and vmappable over a batch
-(``batch_metrics``). A diverging sample gives non-finite metrics and ``finite = False`` in its
-own row only. Any model of quavjax.sim (intermediary, ideal_attitude, full) and the disturbance
-spec in ``Context.setup`` (gusts, noise, delay; see ``resolve_disturbance``) run through the
-same function, so the analyses built on it cover them too.
+(one Metric, ``_Objective``), so no trajectory is stored. It is differentiable w.r.t. every leaf
+of ``Params`` and vmappable over a batch (``batch_metrics``). A sample whose state or signals go
+non-finite (the kernel's status) gives NaN metrics and ``finite = False`` in its own row only.
+Any model of quavjax.sim (intermediary, ideal_attitude, full) and the disturbance spec in
+``Context.setup`` (gusts, noise, delay; see ``resolve_disturbance``) run through the same
+function, so the analyses built on it cover them too.
 
 Boxes (``make_box``) name the uncertain entries of Params searched or sampled by the analyses;
 ``box_values`` evaluates a metric at unit-cube points of a box with the metric chosen by a traced
