@@ -7,10 +7,10 @@ timed in a fresh subprocess with that tree first on PYTHONPATH, the two trees al
 (old, new, old, new, ...), so machine noise falls on both alike; the table gives each tree's
 median warm wall time and the ratio new / old. Workloads (float32, the import's XLA settings):
 
-  simulate        quavjax.simulate(paper_params()), 20 s at dt = 1e-3, trace every 10 steps
+  simulate        quavjax.simulate(paper_params()), 20 s at dt = 1e-4, trace every 100 steps
   simulate_batch  the benchmark workload (benchmarks/workload.py), N = 4096, 5 s at dt = 1e-3,
                   default metrics, one device block loop per core
-  objective       analysis.objective.batch_metrics, N = 1024, 5 s at dt = 1e-2
+  objective       analysis.objective.batch_metrics, N = 8192, 5 s at dt = 1e-2
   gradient        jax.grad of the tuning cost of one run, 5 s at dt = 1e-2 (checkpointed)
 """
 
@@ -35,12 +35,12 @@ from workload import params_batch
 name = {name!r}
 p = qj.paper_params()
 if name == "simulate":
-    run = lambda: qj.simulate(p, t_final=20.0, dt=1e-3, save_every=10).p
+    run = lambda: qj.simulate(p, t_final=20.0, dt=1e-4, save_every=100).p
 elif name == "simulate_batch":
     pb = params_batch(4096, seed=0)
     run = lambda: qj.simulate_batch(pb, t_final=5.0, dt=1e-3, progress=False).table["rms_e1"]
 elif name == "objective":
-    pb = params_batch(1024, seed=0)
+    pb = params_batch(8192, seed=0)
     cfg, ctx = ob.SimConfig(t_final=5.0, dt=1e-2), ob.make_context()
     run = lambda: ob.batch_metrics(pb, ctx, cfg).rms_e1
 else:
