@@ -19,13 +19,20 @@ from .mc import Results, UncertaintySpec, load_results, sample, simulate_batch, 
 from .params import Params, paper_params  # noqa: E402
 from .reference import make_reference  # noqa: E402
 from .kernel import Trajectory, simulate  # noqa: E402
+from .options import RK4, ClosedLoop, Dopri5, Output  # noqa: E402
+from .runner import Runner  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Basis",
+    "ClosedLoop",
+    "Dopri5",
+    "Output",
     "Params",
+    "RK4",
     "Results",
+    "Runner",
     "Trajectory",
     "UncertaintySpec",
     "grid_basis",

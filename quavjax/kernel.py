@@ -26,11 +26,11 @@ from typing import Any, NamedTuple, Optional
 import jax
 import jax.numpy as jnp
 
-from . import basis as rbf
 from . import disturbance as dist_mod
 from . import sim
 from .integrate import kahan_add, rk4_increment
 from .mc.status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK
+from .options import RK4, ClosedLoop, flat_keywords, from_flat
 from .params import Params
 
 
@@ -181,6 +181,9 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
     return out, recs
 
 
+_SIMULATE_FLAT = ("model", "law", "reference", "basis", "psi_star", "disturbance", "dt", "compensated")
+
+
 class Trajectory(NamedTuple):
     """A decimated run: T = n_steps // save_every + 1 samples, t[0] = 0."""
 
@@ -235,22 +238,21 @@ def _simulate(params, setup, *, dt, n_steps, save_every, model, law, compensated
     )
 
 
+@flat_keywords(_SIMULATE_FLAT)
 def simulate(
     params: Params,
+    loop: Optional[ClosedLoop] = None,
+    solver: Optional[RK4] = None,
     *,
     t_final: float = 20.0,
-    dt: float = 1e-3,
     save_every: int = 10,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis: Optional[rbf.Basis] = None,
-    psi_star=0.0,
-    compensated: bool = False,
-    disturbance="auto",
+    **flat,
 ) -> Trajectory:
     """One closed-loop run by fixed-step RK4; returns the trace every `save_every` steps.
 
+    loop: a ``quavjax.ClosedLoop`` (model, law, reference, basis, psi_star, disturbance; default
+    the paper's); solver: ``quavjax.RK4(dt, compensated)`` (default dt = 1e-3). Their fields may
+    also be given by name (``dt=``, ``model=`` ...), as earlier versions took them, not both.
     reference: None (the paper's helix), a dict such as {"kind": "hover", "point": [1, -1, 2]}
     (kinds: helix, hover, step, figure8; see quavjax.reference), or any callable
     ``reference(t) -> (p_r, dp_r, ddp_r)`` (each (3,)), e.g. a lambda: one that is not a pytree of
@@ -272,8 +274,13 @@ def simulate(
     vmapped, fused code). A run whose state or signals go non-finite has status 2 and NaN records
     from its fail_step on.
     """
-    n_steps, setup = sim.check_simulate(params, t_final=t_final, dt=dt, save_every=save_every, model=model,
-                                        law=law, reference=reference, basis=basis, psi_star=psi_star,
-                                        disturbance=disturbance)
-    return _simulate(params.as_arrays(), setup, dt=float(dt), n_steps=n_steps, save_every=save_every, model=model,
-                     law=law, compensated=bool(compensated))
+    loop, solver, _, _ = from_flat("simulate", flat, loop=loop, solver=solver, allowed=_SIMULATE_FLAT)
+    if not isinstance(solver, RK4):
+        raise ValueError(f"simulate integrates by fixed-step RK4 (quavjax.RK4); got {type(solver).__name__} "
+                         "(the shared-step Dopri5 is simulate_batch's)")
+    n_steps, setup = sim.check_simulate(params, t_final=t_final, dt=solver.dt, save_every=save_every,
+                                        model=loop.model, law=loop.law, reference=loop.reference, basis=loop.basis,
+                                        psi_star=loop.psi_star, disturbance=loop.disturbance)
+    return _simulate(params.as_arrays(), setup, dt=float(solver.dt), n_steps=n_steps, save_every=save_every,
+                     model=loop.model, law=loop.law, compensated=solver.compensated)
+

@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from .._meta import jsonable
 from .. import basis as rbf
 from .. import controller, plant, theory
@@ -482,15 +483,17 @@ class BoundCheckResult:
         return "; ".join(parts) + "."
 
 
+# the ClosedLoop / RK4 fields run_bound_check takes by name (besides loop= and solver=)
+_FLAT = ('model', 'law', 'reference', 'basis', 'dt', 'compensated')
+
+
+@flat_keywords(_FLAT)
 def run_bound_check(
     params=None,
     *,
+    loop: Optional[ClosedLoop] = None,
+    solver: Optional[RK4] = None,
     t_final: float = 20.0,
-    dt: float = 1e-3,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis=None,
     omega="visited",
     psi_choices: Sequence[str] = PSI_CHOICES,
     omega_every: Optional[int] = None,
@@ -503,8 +506,8 @@ def run_bound_check(
     save_every: int = 10,
     max_counterexample_traces: int = 5,
     c_override=None,
-    compensated: bool = False,
     progress=None,
+    **flat,
 ) -> BoundCheckResult:
     """Check Theorem 1 on one sample or a batch (see the module docstring).
 
@@ -523,6 +526,11 @@ def run_bound_check(
     per chunk; None (default) when stderr is a terminal, True forced, False off
     (quavjax.mc.progress).
     """
+    loop, solver = loop_and_solver('run_bound_check', flat, loop, solver, dt=1e-3, compensated=False,
+                                   takes=_FLAT)
+    model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)
+    dt = solver.dt
+    compensated = solver.compensated
     from ..mc.progress import make_progress, progress_enabled
 
     progress_enabled(progress)  # refuse a bad value before any work

@@ -15,6 +15,7 @@ from typing import Any, Optional
 import jax
 import numpy as np
 
+from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from .. import basis as rbf
 from ..choices import choices_in_force
 from ..params import Params, field_names, paper_params
@@ -190,17 +191,19 @@ def steady_offset(tr: Trajectory, params: Params, ref) -> dict:
             "criterion": {"rel": OFFSET_AGREE_REL, "abs": OFFSET_AGREE_ABS, "steady_rel": STEADY_REL}}
 
 
+# the ClosedLoop / RK4 fields run_paper takes by name (besides loop= and solver=)
+_FLAT = ('model', 'law', 'reference', 'basis', 'dt', 'compensated')
+
+
+@flat_keywords(_FLAT)
 def run_paper(
     params: Params | None = None,
     *,
+    loop: Optional[ClosedLoop] = None,
+    solver: Optional[RK4] = None,
     t_final: float = 20.0,
-    dt: float = 1e-3,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis: rbf.Basis | None = None,
     save_every: int = 1,
-    compensated: bool = True,
+    **flat,
 ) -> PaperResult:
     """Run the case with both laws on `model`, and the primary `law` on the intermediary and
     ideal_attitude models (the variants figure).
@@ -208,6 +211,11 @@ def run_paper(
     law: the primary law (Figures 2-4 and the variants); the other law runs for the comparison.
     compensated: Kahan-compensated RK4 update (keeps float32 roundoff out of the steady-state
     insets; about 5e-6 m against float64 instead of 5e-5 m)."""
+    loop, solver = loop_and_solver('run_paper', flat, loop, solver, dt=1e-3, compensated=True,
+                                   takes=_FLAT)
+    model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)
+    dt = solver.dt
+    compensated = solver.compensated
     if law not in LAWS:
         raise ValueError(f"law must be one of {list(LAWS)}, got {law!r}")
     params = paper_params() if params is None else params

@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from ..mc.progress import make_progress, progress_enabled
 from ..mc.sampling import sobol_points
 from ..params import VECTOR_FIELDS, Params, field_names, paper_params
@@ -278,6 +279,11 @@ def local_sensitivity(base: Params, ctx, cfg, metric: str, weights, fields=None)
     return LocalSensitivity(tuple(names), nom, der, el, value)
 
 
+# the ClosedLoop / RK4 fields run_sensitivity takes by name (besides loop= and solver=)
+_FLAT = ('model', 'law', 'reference', 'basis', 'disturbance', 'psi_star', 'dt')
+
+
+@flat_keywords(_FLAT)
 def run_sensitivity(
     params: Optional[Params] = None,
     *,
@@ -290,19 +296,15 @@ def run_sensitivity(
     replicates: int = DEFAULT_REPLICATES,
     interval: str = "auto",
     per_axis: bool = False,
+    loop: Optional[ClosedLoop] = None,
+    solver: Optional[RK4] = None,
     t_final: float = 5.0,
-    dt: float = 1e-2,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis=None,
-    disturbance="auto",
-    psi_star: float = 0.0,
     sup_eps: float = 0.0,
     weights: Optional[dict] = None,
     local_fields: Optional[Sequence[str]] = None,
     chunk: int = 1024,
     progress=None,
+    **flat,
 ) -> SensitivityResult:
     """Sobol indices (first order, total, with intervals) of `metric` over `box`
     (default: K in [0, 1]^3, m in [0.4, 0.6], wind in [-1, 1]^3 m/s^2, v0 in [0, 1]^3), grouped
@@ -312,6 +314,10 @@ def run_sensitivity(
     where replicates >= 2, percentile bootstrap over rows (n_boot resamples) where 1.
     progress: a line on stderr over the n (k + 2) runs (samples/s, ETA), updated per chunk;
     None (default) when stderr is a terminal, True forced, False off (quavjax.mc.progress)."""
+    loop, solver = loop_and_solver('run_sensitivity', flat, loop, solver, dt=1e-2, compensated=False,
+                                   takes=_FLAT)
+    model, law, reference, basis, disturbance, psi_star = (loop.model, loop.law, loop.reference, loop.basis, loop.disturbance, loop.psi_star)
+    dt = solver.dt
     check_choice("metric", metric, SENSITIVITY_METRICS)
     progress_enabled(progress)  # refuse a bad value before any work
     for name, v, lo in (("n", n, 4), ("n_boot", n_boot, 10), ("chunk", chunk, 1)):

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from ..mc.progress import make_progress, part_length, progress_enabled
 from ..params import Params, field_names, paper_params
 from ..sim import check_choice
@@ -197,6 +198,11 @@ def _stats(c: np.ndarray) -> dict:
                 max=float(fin.max()), n_nonfinite=int(c.size - fin.size))
 
 
+# the ClosedLoop / RK4 fields run_tuning takes by name (besides loop= and solver=)
+_FLAT = ('model', 'law', 'reference', 'basis', 'disturbance', 'dt')
+
+
+@flat_keywords(_FLAT)
 def run_tuning(
     params: Optional[Params] = None,
     *,
@@ -211,17 +217,14 @@ def run_tuning(
     test_seed: Optional[int] = None,
     n_iters: int = 60,
     lr: float = 0.05,
+    loop: Optional[ClosedLoop] = None,
+    solver: Optional[RK4] = None,
     t_final: float = 5.0,
-    dt: float = 1e-2,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis=None,
-    disturbance="auto",
     thrust_limit: float = 20.0,
     tilt_limit: float = 1.0,
     weights: Optional[dict] = None,
     progress=None,
+    **flat,
 ) -> TuningResult:
     """Tune `gains` (Params field names, default the position loop's kappa1, kappa2, gamma, beta;
     the full model's attitude gains can be added by name) over the uncertainty `box` (default:
@@ -231,6 +234,10 @@ def run_tuning(
     runs (samples/s); None (default) when stderr is a terminal, True forced, False off
     (quavjax.mc.progress). The optimisation runs in parts of equal length between which the
     line is updated; no result depends on it."""
+    loop, solver = loop_and_solver('run_tuning', flat, loop, solver, dt=1e-2, compensated=False,
+                                   takes=_FLAT)
+    model, law, reference, basis, disturbance = (loop.model, loop.law, loop.reference, loop.basis, loop.disturbance)
+    dt = solver.dt
     check_choice("objective", objective, OBJECTIVES)
     gains = tuple(gains)
     if not gains:

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from ..mc.progress import make_progress, part_length, progress_enabled
 from ..params import Params, paper_params
 from ..kernel import simulate
@@ -311,6 +312,11 @@ def _check_pos(name, v):
     return float(v)
 
 
+# the ClosedLoop / RK4 fields run_worst_case takes by name (besides loop= and solver=)
+_FLAT = ('model', 'law', 'reference', 'basis', 'disturbance', 'psi_star', 'dt')
+
+
+@flat_keywords(_FLAT)
 def run_worst_case(
     params: Optional[Params] = None,
     *,
@@ -321,14 +327,9 @@ def run_worst_case(
     seed: int = 0,
     method: str = "auto",
     lr: float = 0.05,
+    loop: Optional[ClosedLoop] = None,
+    solver: Optional[RK4] = None,
     t_final: float = 5.0,
-    dt: float = 1e-2,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis=None,
-    disturbance="auto",
-    psi_star: float = 0.0,
     sup_eps: float = 0.0,
     weights: Optional[dict] = None,
     grad_cost_runs=16.0,
@@ -341,6 +342,7 @@ def run_worst_case(
     mc_chunk: int = 1024,
     measure_cost: bool = True,
     progress=None,
+    **flat,
 ) -> WorstCaseResult:
     """Search the box for the parameters that maximise `metric`; compare with Monte Carlo at the
     same budget. box: {field: (low, high)} (vector fields per axis or all axes; see
@@ -349,6 +351,10 @@ def run_worst_case(
     samples/s, each with its ETA); None (default) when stderr is a terminal, True forced, False
     off (quavjax.mc.progress). The optimisation loops run in parts of equal length between
     which the line is updated; no result depends on it."""
+    loop, solver = loop_and_solver('run_worst_case', flat, loop, solver, dt=1e-2, compensated=False,
+                                   takes=_FLAT)
+    model, law, reference, basis, disturbance, psi_star = (loop.model, loop.law, loop.reference, loop.basis, loop.disturbance, loop.psi_star)
+    dt = solver.dt
     check_choice("metric", metric, WORST_CASE_METRICS)
     check_choice("method", method, METHODS)
     n_starts = _check_pos_int("n_starts", n_starts, 2)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import inspect
 import logging
 from typing import Any, Callable, Optional
 
@@ -133,14 +132,10 @@ def _keywords(spec: Optional[str]) -> set:
     """Keyword names a function takes ({None} if it takes **kwargs)."""
     if not spec:
         return set()
-    fn = _resolve(spec)
-    out = set()
-    for k, p in inspect.signature(fn).parameters.items():
-        if p.kind is inspect.Parameter.VAR_KEYWORD:
-            out.add(None)
-        elif p.kind is not inspect.Parameter.VAR_POSITIONAL and k not in _STRUCTURAL:
-            out.add(k)
-    return out
+    from quavjax.options import keywords
+
+    names, any_kw = keywords(_resolve(spec))
+    return (names - _STRUCTURAL) | ({None} if any_kw else set())
 
 
 def split_options(a: "Analysis", opts: dict) -> tuple[dict, dict]:
@@ -228,8 +223,10 @@ class Context:
         """Call fn with the keyword arguments it accepts. A setting it does not take is noted
         in the report when its value is not the library default (so a reader knows that, e.g.,
         the paper reproduction ran both laws whatever ``law=`` said)."""
-        sig = inspect.signature(fn).parameters
-        if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in sig.values()):
+        from quavjax.options import keywords
+
+        sig, any_kw = keywords(fn)
+        if any_kw:
             return fn(*args, **kwargs)
         use = {k: v for k, v in kwargs.items() if k in sig}
         defaults = {"model": "intermediary", "law": "scalar", "compensated": False, **(_defaults or {})}
@@ -346,7 +343,9 @@ def _run_mc(ctx: Context):
 
         from quavjax.mc import campaign
 
-        takes = inspect.signature(mc.simulate_batch).parameters
+        from quavjax.options import keywords
+
+        takes = keywords(mc.simulate_batch)[0]
         ckw = {k: v for k, v in {**kw, **adaptive, **ctx.options("robustness")}.items()
                if k in takes and k not in ("out_dir", "meta", "chunk_size")}
         out = m["out_dir"] or os.path.join(ctx.outdir, "campaign")
@@ -356,8 +355,12 @@ def _run_mc(ctx: Context):
                                         executor_options=dict(m["executor"]), chunk_size=m["chunk_size"], **ckw)
         results.metadata["meta"].update(meta)
     else:
-        results = ctx.call(mc.simulate_batch, batch, _analysis="robustness", **kw, **adaptive,
-                           **ctx.options("robustness"))
+        # the config's names become the run's objects here (one table: quavjax.options.FLAT)
+        from quavjax.options import FLAT, from_flat
+
+        flat = {**kw, **adaptive, **ctx.options("robustness")}
+        loop, solver, output, runner = from_flat("mc", {k: flat.pop(k) for k in list(flat) if k in FLAT})
+        results = mc.simulate_batch(batch, loop, solver, output=output, runner=runner, **flat)
     if m["check_accuracy"]:  # the achieved error, measured after the run against a tight solve
         extra = ({"integrator": "dopri5", "integrator_rtol": adaptive["rtol"]} if adaptive
                  else {"compensated": kw["compensated"]})

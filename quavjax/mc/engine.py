@@ -41,23 +41,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _meta, _xla
-from .. import basis as rbf
-from .. import controller, plant, sim
+from .. import sim
 from ..params import VECTOR_FIELDS, Params, check_params, field_names
 from ..reference import describe
 from . import metrics as metrics_mod
-from . import shared_step, store
+from . import shared_step
 from .. import disturbance as dist_mod
 from ..kernel import _one_sample
-from .progress import Progress
+from ..options import FLAT, ClosedLoop, Dopri5, Output, flat_keywords, from_flat
+from ..runner import DEFAULT_CHUNK, Runner, chunk_layout  # noqa: F401 (the campaign's, benchmarks')
 from .results import Results, TraceParts, param_columns
 
 from .status import STATUS_NAMES
-INTEGRATORS = ("rk4", "dopri5")
-DEFAULT_CHUNK = 16384
-
-_MODELS = tuple(plant.MODELS)  # intermediary, ideal_attitude, full
-
 
 _STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", "block", "integrator", "max_steps",
            "every")
@@ -170,30 +165,8 @@ def _host_extras(extras, n):
     return jax.tree.map(np.asarray, extras)
 
 
-def chunk_layout(n: int, chunk_size: int, unit: int) -> tuple[int, int]:
-    """(chunk, n_chunks): balanced chunks, as many as chunk_size asks for, each a whole number of
-    units (block_size x devices), so padding stays below one unit per chunk."""
-    n_chunks = -(-n // chunk_size)
-    chunk = -(-(-(-n // n_chunks)) // unit) * unit
-    return chunk, -(-n // chunk)
-
-
 def _take(tree, idx):
     return jax.tree.map(lambda x: x[idx], tree)
-
-
-def _local_devices(devices):
-    if devices is None:
-        return list(jax.local_devices())
-    if isinstance(devices, int):
-        all_dev = jax.local_devices()
-        if not 1 <= devices <= len(all_dev):
-            raise ValueError(f"devices must be between 1 and {len(all_dev)} (local devices), got {devices}")
-        return list(all_dev[:devices])
-    devices = list(devices)
-    if not devices:
-        raise ValueError("devices must be None, an int >= 1 or a non-empty list of jax devices")
-    return devices
 
 
 def _hash_arrays(h, tree):
@@ -218,155 +191,101 @@ def _trace_every(n_steps, trace_every):
     return trace_every
 
 
+@flat_keywords(FLAT)
 def simulate_batch(
     params_batch: Params,
+    loop: Optional[ClosedLoop] = None,
+    solver=None,
     *,
     t_final: float = 20.0,
-    dt: float = 1e-3,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis: Optional[rbf.Basis] = None,
-    psi_star=0.0,
-    disturbance="auto",
-    metrics="default",
-    chunk_size: Optional[int] = None,
-    save_traces=0,
-    trace_every: Optional[int] = None,
-    worst_traces: int = 0,
-    worst_by: str = "max_e1_after",
+    output: Optional[Output] = None,
+    runner: Optional[Runner] = None,
     extras=None,
-    out_dir: Optional[str] = None,
-    progress: Optional[bool] = None,
-    devices=None,
-    blowup: float = 1e6,
-    compensated: bool = False,
-    unroll: int = 1,
-    block_size: int = 1024,
-    integrator: str = "rk4",
-    rtol: float = 1e-6,
-    atol: Optional[float] = None,
-    max_steps: int = 100_000,
     meta: Optional[dict] = None,
-    on_chunk=None,
     _only_chunks=None,
+    **flat,
 ) -> Results:
     """Run every sample of a Params batch (leading axis N), streaming metrics.
 
-    t_final, dt, model, law, reference, basis, psi_star, compensated: as ``quavjax.simulate``.
-    disturbance: "auto" (default: gusts / noise / delay compiled in iff some sample sets a field of
-        theirs, decided on the concrete batch), None (off), or what ``sim.make_setup`` accepts.
-    metrics: "default" (``metrics.default_metrics()``) or a list of Metric objects / names.
-    chunk_size: the most samples per compiled call (default 16384); the run uses
-      ceil(N / chunk_size) equal chunks, each rounded up to a multiple of block_size x devices
-      (the last chunk is padded by repeating its last sample). Memory is bounded by it, not by N.
-    save_traces: int m (m evenly spaced samples) or a list of sample indices whose decimated
-      traces (every ``trace_every`` steps; default: at most ~2000 points) are kept, re-run after
-      the table by the table's own block program on their own block, so their status, fail step
-      and metrics are the table's bit for bit (checked: ``traces["reproduces_table"]``, and a
-      warning if not):
-      t, ||e1||, e1, p, ||U||, Uz, thrust, tilt (of the realised input), psi_hat (or ||W||), NN
-      term, L2.
-    worst_traces, worst_by: also keep the traces of the k worst samples (failed ones first,
-      then the largest ``worst_by``), re-run the same way.
-      Trace memory: the M traced samples are re-run in parts of at most C = chunk size traces
-      (consecutive rows, each table block re-run once per part), so the re-run holds one part
-      (C x T records of ~14 values, T = n_steps / trace_every + 1: about 0.2 MB per trace at
-      T = 2001 in float64) plus one block's records; without out_dir the M returned traces are
-      in memory too; with out_dir each part is written to out_dir/traces_*.npz and dropped, and
-      ``Results.traces`` is a ``TraceParts`` that reads them on access (``tr[k]`` holds column
-      k of all M traces, ``tr.iter_parts()`` one part at a time). Parts are bitwise the
-      one-part run's; a rerun loads them instead of re-running.
+    loop: a ``quavjax.ClosedLoop`` (model, law, reference, basis, psi_star, disturbance; default
+      the paper's). ``disturbance="auto"`` (its default) compiles gusts / noise / delay in iff
+      some sample sets a field of theirs, decided on the concrete batch.
+    solver: ``quavjax.RK4(dt)`` (the default, dt = 1e-3) or ``quavjax.Dopri5(dt, rtol, atol,
+      max_steps)``: one adaptive step per block of block_size samples, dt the grid of the
+      metrics; the table then gains the block's n_accepted / n_rejected counts. Not with sensor
+      noise (a piecewise-constant random input defeats step control); gusts and delay are fine.
+    t_final: the horizon [s], a whole number of steps dt.
+    output: a ``quavjax.Output``: the metrics, the divergence threshold (blowup), the traces kept.
+      Traces (every ``trace_every`` steps): t, ||e1||, e1, p, ||U||, Uz, thrust, tilt (of the
+      realised input), psi_hat (or ||W||), NN term, L2 of the chosen samples (save_traces) and
+      of the worst ones (worst_traces, worst_by: failed first, then the largest worst_by),
+      re-run after the table by the table's own block program on their own block, so their
+      status, fail step and metrics are the table's bit for bit (checked:
+      ``traces["reproduces_table"]``, and a warning if not). Trace memory: the M traced samples
+      are re-run in parts of at most C = chunk size traces, so the re-run holds one part (C x T
+      records of ~14 values, T = n_steps / trace_every + 1: about 0.2 MB per trace at T = 2001
+      in float64) plus one block's records; without out_dir the M returned traces are in memory
+      too; with out_dir each part is written to out_dir/traces_*.npz and dropped, and
+      ``Results.traces`` is a ``TraceParts`` that reads them on access. A rerun loads them.
+    runner: a ``quavjax.Runner``: chunk_size, block_size, devices, out_dir (stream and resume),
+      progress, on_chunk. Nothing in it changes a result (bitwise, for one block_size).
     extras: an optional pytree with the sample axis on every leaf, passed to metrics as ctx.extras.
-    out_dir: stream each finished chunk atomically to out_dir/chunk_*.npz (each with the run
-      key); a rerun with the same inputs resumes (finished chunks are loaded, not recomputed);
-      a chunk of another run is refused (ValueError), one without a key recomputed. Two
-      processes may compute the same run into one out_dir (quavjax/mc/store.py).
-    progress: a progress line over chunks on stderr (samples/s, sample-steps/s, ETA): None (the
-      default) when stderr is a terminal, True always (at most ~20 lines into a file), False never.
-    devices: None (all local devices), an int (the first n) or a list of devices; each chunk is
-      split into one contiguous share per device, all run by the same single-device program.
-    blowup: a sample whose |state component| exceeds this is flagged diverged (status 1).
-    block_size: samples per compiled block (each device runs its share of a chunk as a loop over
-      blocks of this size); results are bitwise independent of chunk_size and of the device
-      count for a given block_size (and dtype, flags and machine). Capped at N.
-    unroll: lax.scan unroll factor. meta: JSON-able dict stored in the metadata (seed, spec...).
-    integrator: "rk4" (fixed step dt, the default) or "dopri5": Dormand-Prince 5(4) with one
-      adaptive step per block of block_size samples (error <= rtol |y| + atol per state
-      component, max over the block's live samples; atol defaults to rtol); dt is then the grid
-      of the metrics (states from the dense output), max_steps the most steps (accepted +
-      rejected) per block, and the table gains the block's n_accepted / n_rejected counts.
-      Not with sensor noise (a piecewise-constant random input defeats step control); gusts and
-      the measurement delay are fine.
-    on_chunk: optional callback(chunk_index, n_chunks) after each finished chunk.
+    meta: a JSON-able dict stored in the metadata (seed, spec...).
+    flat keywords: the fields of those objects by name (``dt=``, ``model=``, ``integrator=
+      "dopri5"``, ``rtol=``, ``chunk_size=``, ``save_traces=`` ...: ``quavjax.options.FLAT``), as
+      earlier versions took them; each may be given here or in its object, not both.
 
     (``_only_chunks``: a campaign worker's share, quavjax/mc/campaign.py: compute only these chunk
     indices into out_dir, skip those already there, assemble nothing; returns a dict of what it did.)
     """
     t_start = time.perf_counter()
     _xla.warn_if_unconfigured()
-    sim.check_choice("model", model, _MODELS)
-    sim.check_choice("law", law, controller.LAWS)
+    loop, solver, output, runner = from_flat("simulate_batch", flat, loop=loop, solver=solver, output=output,
+                                             runner=runner)
+    model, law, integrator = loop.model, loop.law, solver.name
+    dt = float(solver.dt)
     n_steps = sim.steps_for(t_final, dt)
-    dt = float(dt)
-    metric_objs = metrics_mod.resolve(metrics)
-    if not (isinstance(blowup, (int, float)) and not isinstance(blowup, bool) and blowup > 0):
-        raise ValueError(f"blowup must be a number > 0, got {blowup!r}")
-    if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
-        raise ValueError(f"unroll must be an int >= 1, got {unroll!r}")
-    sim.check_choice("integrator", integrator, INTEGRATORS)
-    atol = rtol if atol is None else atol
-    for name, val in (("rtol", rtol), ("atol", atol)):
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not (math.isfinite(val) and val > 0):
-            raise ValueError(f"{name} must be a finite number > 0, got {val!r}")
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-        raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
-    sim.check_integrator_options(integrator, compensated=compensated)
+    metric_objs = metrics_mod.resolve(output.metrics)
+    adaptive = isinstance(solver, Dopri5)
+    rtol, atol = solver.tolerances if adaptive else (1e-6, 1e-6)  # (unused by rk4)
     # shapes, an empty batch, every value in its field's range (quavjax.params.RANGES; the full
     # model's rules and the disturbance fields included); a NaN in a field every loop reads is
     # flagged per sample (status non-finite), not refused
     check_params(params_batch, where="params_batch", batched=True, model=model, dt=dt)
     host, n = _host_batch(params_batch)
     host_ex = _host_extras(extras, n)
-    devs = _local_devices(devices)
+    devs, block, chunk, n_chunks = runner.layout(n)
     n_dev = len(devs)
-    if chunk_size is None:
-        chunk = min(n, DEFAULT_CHUNK)
-    else:
-        if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) or chunk_size < 1:
-            raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
-        chunk = int(chunk_size)
-    if isinstance(block_size, bool) or not isinstance(block_size, (int, np.integer)) or block_size < 1:
-        raise ValueError(f"block_size must be an int >= 1, got {block_size!r}")
-    block = int(min(block_size, n))  # no block larger than the batch
-    chunk, n_chunks = chunk_layout(n, chunk, block * n_dev)
-    trace_idx = _trace_indices(save_traces, n)
-    if isinstance(worst_traces, bool) or not isinstance(worst_traces, int) or worst_traces < 0:
-        raise ValueError(f"worst_traces must be an int >= 0, got {worst_traces!r}")
-    every = _trace_every(n_steps, trace_every) if (len(trace_idx) or worst_traces) else None
+    trace_idx = _trace_indices(output.save_traces, n)
+    every = (_trace_every(n_steps, output.trace_every) if (len(trace_idx) or output.worst_traces) else None)
 
     dtype = jnp.result_type(float)
+    disturbance = loop.disturbance
     if isinstance(disturbance, str) and disturbance == "auto":
         disturbance = dist_mod.spec_for(params_batch, dt)
-    setup = sim.make_setup(reference, basis, psi_star, disturbance)
+    setup = sim.make_setup(loop.reference, loop.basis, loop.psi_star, disturbance)
     sim.check_integrator_options(integrator, noise=setup.disturbance is not None and setup.disturbance.noise)
     # per device: the replicated inputs, and its share of every chunk (contiguous rows)
+    blowup = output.blowup
     dev_args = [jax.device_put((setup, jnp.asarray(blowup, dtype), jnp.asarray([rtol, atol], dtype)), d) for d in devs]
     share = chunk // n_dev
+    compensated = bool(getattr(solver, "compensated", False))
+    unroll = int(getattr(solver, "unroll", 1))
+    max_steps = int(getattr(solver, "max_steps", 100_000))
     static = dict(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metric_objs,
-                  compensated=bool(compensated), unroll=unroll, integrator=integrator, max_steps=max_steps)
+                  compensated=compensated, unroll=unroll, integrator=integrator, max_steps=max_steps)
     local_static = dict(static, block=block)
 
     config = {
         "n": n, "t_final": float(t_final), "dt": dt, "n_steps": n_steps, "model": model, "law": law,
         "reference": _json_safe(describe(setup.reference)),
         "basis": {"size": setup.basis.size, "width": float(np.asarray(setup.basis.width))},
-        "psi_star": float(np.asarray(psi_star)), "disturbance": repr(disturbance),
+        "psi_star": float(np.asarray(loop.psi_star)), "disturbance": repr(disturbance),
         "metrics": [repr(m) for m in metric_objs], "chunk_size": chunk, "n_chunks": n_chunks,
-        "blowup": float(blowup), "compensated": bool(compensated), "unroll": unroll, "block_size": block,
+        "blowup": float(blowup), "compensated": compensated, "unroll": unroll, "block_size": block,
         "dtype": np.dtype(dtype).name, "integrator": integrator,
     }
-    if integrator == "dopri5":
+    if adaptive:
         config.update({"rtol": float(rtol), "atol": float(atol), "max_steps": max_steps, "metric_dt": dt})
 
     def rows_inputs(idx, device):
@@ -382,91 +301,22 @@ def simulate_batch(
         return outs, lo, hi
 
     names = _output_names(host, host_ex, dev_args[0][0], dev_args[0][1], dtype, static)
-    if integrator == "dopri5":
+    if adaptive:
         names += ["n_accepted", "n_rejected"]
 
-    # resume
+    # the run's key (resume): its configuration and every input array
     st = None
-    done: dict[int, dict[str, np.ndarray]] = {}
-    if out_dir is not None:
+    if runner.out_dir is not None:
         h = hashlib.sha256(json.dumps({k: v for k, v in config.items() if k != "n_chunks"}, sort_keys=True).encode())
         _hash_arrays(h, host)
         _hash_arrays(h, host_ex)
         _hash_arrays(h, setup)
-        st = store.ChunkStore(out_dir, key=h.hexdigest(), n_chunks=n_chunks, config=_json_safe(config))
-        if _only_chunks is None:
-            done = st.load_finished()
+        st = runner.open_store(h.hexdigest(), n_chunks, _json_safe(config))
+    layout = dict(n=n, chunk=chunk, n_chunks=n_chunks, n_steps=n_steps, st=st)
     if _only_chunks is not None:  # a campaign worker: its chunks only, into the shared store
-        if st is None:
-            raise ValueError("_only_chunks needs out_dir (the campaign's shared store)")
-        share_of = [int(i) for i in _only_chunks]
-        bad = [i for i in share_of if not 0 <= i < n_chunks]
-        if bad:
-            raise ValueError(f"chunk indices {bad} are outside this run's 0..{n_chunks - 1}")
-        there = set(st.finished())
-        todo = [i for i in share_of if i not in there]
-        bar = Progress(sum(min((i + 1) * chunk, n) - i * chunk for i in todo), len(todo), n_steps, enabled=progress)
-        pending = launch(todo[0]) if todo else None
-        for j, i in enumerate(todo):
-            out, lo, hi = pending
-            pending = launch(todo[j + 1]) if j + 1 < len(todo) else None
-            cols = {k: np.concatenate([np.asarray(o[k]) for o in out])[: hi - lo] for k in names}
-            (bar.warm if j == 0 else bar.update)(hi - lo)
-            st.write(i, {**cols, "sample_index": np.arange(lo, hi, dtype=np.int64)})
-            if on_chunk is not None:
-                on_chunk(i, n_chunks)
-        bar.close()
-        return {"computed": todo, "already_there": [i for i in share_of if i in there], "n_chunks": n_chunks,
-                "chunk": chunk, "key": st.key, "wall_s": time.perf_counter() - t_start}
-
-    todo = [i for i in range(n_chunks) if i not in done]
-    bar = Progress(n, n_chunks, n_steps, enabled=progress)
-    bar.skip(sum(min((i + 1) * chunk, n) - i * chunk for i in done), len(done))
-    out_cols: Optional[dict[str, np.ndarray]] = None
-
-    def put(cols, lo, hi):
-        nonlocal out_cols
-        if out_cols is None:
-            out_cols = {k: np.empty((n,) + np.shape(v)[1:], dtype=np.asarray(v).dtype) for k, v in cols.items()}
-        for k, v in cols.items():
-            out_cols[k][lo:hi] = v[: hi - lo]
-
-    for i, cols in done.items():
-        missing = [k for k in names if k not in cols]
-        if missing:
-            raise ValueError(f"out_dir chunk {i} lacks columns {missing}; delete {out_dir!r} to start over")
-        rows = cols.get("sample_index")
-        if rows is not None and not np.array_equal(rows, np.arange(i * chunk, min((i + 1) * chunk, n))):
-            raise ValueError(f"out_dir file {st.path(i)!r} holds the rows of another chunk (sample_index "
-                             f"{int(rows[0]) if rows.size else '-'}..); delete it to recompute it")
-        put({k: cols[k] for k in names}, i * chunk, min((i + 1) * chunk, n))
-
-    t_first = None
-    computed_samples = 0
-    t_after_first = None
-    # the first chunk runs alone (compile + one chunk, timed); then chunk i + 1 is dispatched
-    # before chunk i is fetched
-    pending = launch(todo[0]) if todo else None
-    for j, i in enumerate(todo):
-        out, lo, hi = pending
-        if j == 0:
-            jax.block_until_ready(out)
-        pending = launch(todo[j + 1]) if j + 1 < len(todo) else None
-        cols = {k: np.concatenate([np.asarray(o[k]) for o in out])[: hi - lo] for k in names}
-        now = time.perf_counter()
-        if t_first is None:
-            t_first = now - t_start
-            t_after_first = now
-            bar.warm(hi - lo)
-        else:
-            computed_samples += hi - lo
-            bar.update(hi - lo)
-        if st is not None:
-            st.write(i, {**cols, "sample_index": np.arange(lo, hi, dtype=np.int64)})
-        put(cols, lo, hi)
-        if on_chunk is not None:
-            on_chunk(i, n_chunks)
-    bar.close()
+        done = runner.run_share(launch, names, _only_chunks, **layout)
+        return {**done, "wall_s": time.perf_counter() - t_start}
+    out_cols, timing = runner.run_chunks(launch, names, t_start=t_start, **layout)
     t_end = time.perf_counter()
 
     table = param_columns(host, dtype)
@@ -481,13 +331,13 @@ def simulate_batch(
 
     # traces (chosen samples, then the worst ones)
     traces = None
-    worst_idx = _worst_indices(table, worst_by, worst_traces) if worst_traces else np.zeros(0, np.int64)
+    worst_idx = (_worst_indices(table, output.worst_by, output.worst_traces) if output.worst_traces
+                 else np.zeros(0, np.int64))
     all_idx = np.concatenate([trace_idx, worst_idx]).astype(np.int64)
     if len(all_idx):
         traces = _collect_traces(all_idx, len(trace_idx), lambda rows: rows_inputs(rows, devs[0]), chunk, block, n,
                                  table, static=local_static, every=every, dev_args=dev_args[0], st=st)
 
-    steady = (computed_samples * n_steps / (t_end - t_after_first)) if computed_samples and t_end > t_after_first else None
     metadata = {
         "config": config,
         "devices": [str(d) for d in devs],
@@ -496,24 +346,18 @@ def simulate_batch(
         "status_codes": STATUS_NAMES,
         "units": metrics_mod.UNITS,
         "settle_time": _settle_meta(metric_objs, t_final),
-        "timing": {
-            "wall_s": t_end - t_start,
-            "first_chunk_s": t_first,
-            "chunks_computed": len(todo),
-            "chunks_loaded": len(done),
-            "steady_sample_steps_per_s": steady,
-        },
+        "timing": {"wall_s": t_end - t_start, **timing},
         "versions": _meta.versions(),
         "xla": _xla.status(),
         "git": _meta.git_revision(),
         "meta": _json_safe(meta or {}),
     }
     if st is not None:
-        metadata["out_dir"] = os.path.abspath(out_dir)
+        metadata["out_dir"] = runner.abs_out_dir
     res = Results(table=table, traces=traces, metadata=metadata)
     if st is not None:
-        res.to_npz(os.path.join(out_dir, "results.npz"))
-        res.to_parquet(os.path.join(out_dir, "results.parquet"), traces=False)  # traces: to_npz wrote them
+        res.to_npz(os.path.join(runner.out_dir, "results.npz"))
+        res.to_parquet(os.path.join(runner.out_dir, "results.parquet"), traces=False)  # traces: to_npz wrote them
     return res
 
 
@@ -684,7 +528,8 @@ def run(spec, n: Optional[int], seed: int, *, base: Optional[Params] = None, **k
     from .spec import UncertaintySpec
 
     spec = spec.validate() if isinstance(spec, UncertaintySpec) else UncertaintySpec.from_dict(spec)
-    batch = sample(spec, n, seed, base, reference=kw.get("reference"))
+    loop = kw.get("loop")
+    batch = sample(spec, n, seed, base, reference=kw.get("reference") if loop is None else loop.reference)
     meta = dict(kw.pop("meta", None) or {})
     meta.update({"seed": int(seed), "spec": spec.to_dict(), "design": spec.design})
     return simulate_batch(batch, meta=meta, **kw)
