@@ -159,9 +159,6 @@ def check_choice(name, value, allowed):
         raise ValueError(f"{name} must be one of {list(allowed)}, got {value!r}{did_you_mean(value, allowed)}")
 
 
-INTEGRATORS = ("rk4", "dopri5")
-
-
 def check_integrator_options(integrator: str = "rk4", *, compensated=False, noise=False, tol=None,
                              names: Optional[dict] = None) -> None:
     """The combinations of integrator options that cannot work together (ValueError), shared by
@@ -169,7 +166,9 @@ def check_integrator_options(integrator: str = "rk4", *, compensated=False, nois
     line's keys; default: the API's argument names)."""
     nm = {"integrator": "integrator", "compensated": "compensated", "tol": "tol", "noise": "sensor noise",
           **(names or {})}
-    check_choice(nm["integrator"], integrator, INTEGRATORS)
+    from .options import SOLVERS
+
+    check_choice(nm["integrator"], integrator, tuple(SOLVERS))
     if integrator == "dopri5" and compensated:
         raise ValueError(f"{nm['compensated']}=True is for {nm['integrator']}='rk4' (Kahan-summed fixed steps); "
                          "dopri5 controls its error: drop it, or use rk4")

@@ -152,3 +152,16 @@ def test_the_paper_run_keeps_its_compensated_default():
     assert solver == q.RK4(dt=1e-3, compensated=True) and loop.model == "intermediary"
     _, solver = options.loop_and_solver("run_paper", {"dt": 2e-3}, dt=1e-3, compensated=True, takes=paper._FLAT)
     assert solver == q.RK4(dt=2e-3, compensated=True)
+
+
+def test_the_gain_study_sets_each_scenario_model_in_the_given_loop():
+    from quavjax.analysis.gains import run_gain_study
+
+    sc = {"a": dict(model="ideal_attitude", K_range=(0.0, 1.0))}
+    kw = dict(scenarios=sc, t_final=0.5, progress=False)
+    flat = run_gain_study(16, 1, reference={"kind": "hover", "point": [0.0, 0.0, 1.0]}, dt=0.01, **kw)[0]
+    obj = run_gain_study(16, 1, loop=q.ClosedLoop(reference={"kind": "hover", "point": [0.0, 0.0, 1.0]}),
+                         solver=q.RK4(dt=0.01), **kw)[0]
+    assert flat.config == obj.config and obj.config["model"] == "ideal_attitude"
+    for k in flat.table:
+        assert _eq(flat.table[k], obj.table[k]), k

@@ -57,6 +57,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from .._meta import jsonable
 from .. import stats
 from ..params import Params, broadcast_batch, paper_params
@@ -200,6 +201,12 @@ class GainResult:
                 "rates": jsonable(self.rates()), "verdicts": self.verdicts()}
 
 
+# the ClosedLoop / RK4 fields run_gain_conditions takes by name (besides loop= and solver=)
+_FLAT = ('model', 'law', 'reference', 'basis', 'dt')
+_DT, _T_FINAL = 5e-3, 20.0  # its default step and horizon
+
+
+@flat_keywords(_FLAT)
 def run_gain_conditions(
     n: int = 512,
     seed: int = 0,
@@ -210,15 +217,12 @@ def run_gain_conditions(
     mass_range=(0.3, 1.0),
     p0_spread: float = 1.0,
     v0_spread: float = 1.0,
-    model: str = "intermediary",
-    law: str = "scalar",
     thrust_to_weight: float = math.inf,
     tilt_max: float = math.inf,
-    reference=None,
-    basis=None,
     base: Optional[Params] = None,
-    t_final: float = 20.0,
-    dt: float = 5e-3,
+    loop: Optional[ClosedLoop] = None,
+    solver: Optional[RK4] = None,
+    t_final: float = _T_FINAL,
     track_tol: float = 1.0,
     diverge_e1: float = 1e3,
     growth: float = 2.0,
@@ -230,6 +234,7 @@ def run_gain_conditions(
     chunk_size: Optional[int] = None,
     draws: Optional[dict] = None,
     progress=None,
+    **flat,
 ) -> GainResult:
     """Sample gains across and below Theorem 1's region and classify each run (module doc).
 
@@ -245,6 +250,10 @@ def run_gain_conditions(
     (default) when stderr is a terminal, True forced, False off, or a quavjax.mc.progress.Progress
     to count into (run_gain_study: one line over all scenarios).
     """
+    loop, solver = loop_and_solver('run_gain_conditions', flat, loop, solver, dt=_DT, compensated=False,
+                                   takes=_FLAT)
+    model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)
+    dt = solver.dt
     from ..mc.engine import simulate_batch
     from ..mc.progress import chunk_feed, make_progress, progress_enabled
     from ..sim import steps_for
@@ -366,18 +375,21 @@ SCENARIOS = {
 def run_gain_study(n: int = 512, seed: int = 0, scenarios=None, progress=None, **kw) -> list:
     """The three scenarios of the issue (SCENARIOS), each a GainResult, same draws per seed.
     progress: one line over all scenarios' samples (run_gain_conditions)."""
-    import inspect
+    import dataclasses
 
     from ..mc.progress import make_progress
     from ..sim import steps_for
 
     scenarios = SCENARIOS if scenarios is None else scenarios
     out = []
-    default = inspect.signature(run_gain_conditions).parameters
-    n_steps = steps_for(kw.get("t_final", default["t_final"].default), kw.get("dt", default["dt"].default))
+    dt = kw["solver"].dt if kw.get("solver") is not None else kw.get("dt", _DT)
+    n_steps = steps_for(kw.get("t_final", _T_FINAL), dt)
     with make_progress(progress, n * len(scenarios), label="gain_conditions", n_steps=n_steps) as bar:
         for name, sc in scenarios.items():
             args = dict(kw)
+            sc = dict(sc)
+            if args.get("loop") is not None and "model" in sc:  # the scenario's model, in the given loop
+                args["loop"] = dataclasses.replace(args["loop"], model=sc.pop("model"))
             args.update(sc)
             out.append(run_gain_conditions(n, seed, name=name, progress=bar, **args))
     return out

@@ -171,7 +171,6 @@ def register() -> None:
 # the command line); this module checks types and shapes, then asks it.
 
 PRECISIONS = ("float32", "float64")
-INTEGRATORS = ("rk4", "dopri5")
 FORMATS = ("html", "md", "json")
 
 
@@ -216,9 +215,12 @@ def _check_params(p: dict, *, model=None, dt=None) -> dict:
 
 
 def _check_integrator(d: dict) -> dict:
-    if d["method"] not in INTEGRATORS:
-        raise ConfigError(f"integrator.method must be one of {list(INTEGRATORS)}, got {d['method']!r}"
-                          f"{did_you_mean(d['method'], INTEGRATORS)}")
+    from quavjax.options import SOLVERS  # integrator.method names a solver object
+
+    methods = tuple(SOLVERS)
+    if d["method"] not in methods:
+        raise ConfigError(f"integrator.method must be one of {list(methods)}, got {d['method']!r}"
+                          f"{did_you_mean(d['method'], methods)}")
     dt, tf = _num("integrator.dt", d["dt"]), _num("integrator.t_final", d["t_final"])
     if not (dt > 0 and math.isfinite(dt)):
         raise ConfigError(f"integrator.dt must be a finite number > 0 [s], got {dt}")

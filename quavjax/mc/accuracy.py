@@ -40,6 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..options import SOLVERS
 from .. import controller, kernel, plant, sim
 from ..integrate import rk4_step
 from ..params import Params, field_names
@@ -498,7 +499,7 @@ def check_accuracy(
     _check_common(None, t_final, model, law)
     n_steps = sim.steps_for(t_final, dt)
     sim.check_choice("solver", solver, ("scipy", "diffrax"))
-    sim.check_choice("integrator", integrator, ("rk4", "dopri5"))
+    sim.check_choice("integrator", integrator, tuple(SOLVERS))
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     idx = pick_subsample(params_batch, subsample, seed)
     host = _host(params_batch)
