@@ -6,7 +6,7 @@ controller's request U (3.14):
 
 1. Commands (5.3) = (4.1): eta_re = [phi_re, theta_re, yaw] and u_cmd = m ||U|| (3.3), shaped
    exactly as the ideal_attitude model shapes them (uz_min floor, tilt_max clip, thrust_max):
-   ``plant.realised_input("ideal_attitude", ...)`` is reused so the two models stay in step.
+   the same steps as ``plant.IdealAttitude.realise`` (tested equal), so the two models stay in step.
 2. eta_re's derivatives [choice]: a second-order command filter per angle,
        d2 eta_c/dt2 = omega_n^2 (eta_re - eta_c) - 2 zeta omega_n d eta_c/dt,
    whose states give eta_c, d eta_c/dt and d2 eta_c/dt2 exactly (command-filtered
@@ -67,7 +67,8 @@ ideal_attitude model does (max ||e1|| over t >= 15 s: 0.0543 m, float32 and floa
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -76,7 +77,24 @@ import numpy as np
 from . import basis as rbf
 from . import plant
 
-MODELS = ("full",)
+@dataclasses.dataclass(frozen=True)
+class Full:
+    """The cascaded quadrotor (module docstring): attitude, command-filter and rotor states."""
+
+    name: ClassVar[str] = "full"
+    attitude_states: ClassVar[bool] = True
+
+    def realise(self, U, plant_x, params, att_noise=None):
+        """(accel (3,), thrust (), attitude (3,), d FullState/dt); att_noise: the attitude
+        sensors' noise [on eta1 (3), on Omega (3)] or None."""
+        eta_m = om_m = None
+        if att_noise is not None:
+            eta_m, om_m = plant_x.eta + att_noise[:3], plant_x.omega + att_noise[3:]
+        act, dplant = realise(U, plant_x, params, eta_meas=eta_m, omega_meas=om_m)
+        return act.accel_in, act.thrust, plant_x.eta, dplant
+
+    def initial(self, U_of, params):
+        return init_state(U_of, params)
 
 _TINY = 1e-30
 _U_MIN = 1e-9  # [m/s^2] ||U(0)|| below which init_state takes (5.3)'s rate as 0 (no thrust direction)
@@ -330,7 +348,7 @@ def rotor_command(u, tau, params):
 def commands(U, params):
     """(eta_re (3,), u_cmd ()): the attitude (5.3) = (4.1) and thrust (3.3) realising U,
     with the ideal_attitude model's shaping (uz_min, tilt_max, thrust_max)."""
-    uz = jnp.maximum(U[2], params.uz_min)  # the same steps as plant.realised_input("ideal_attitude")
+    uz = jnp.maximum(U[2], params.uz_min)  # the same steps as plant.IdealAttitude.realise
     U = jnp.stack([U[0], U[1], uz])  # (tested equal), without its scatter, slow under vmap
     att = plant.attitude_from_U(U, params.yaw)
     u_cmd = jnp.minimum(plant.thrust(U, params.m), params.thrust_max)

@@ -145,7 +145,8 @@ class Output:
     worst_by: str = "max_e1_after"
 
     def __post_init__(self):
-        _positive("blowup", self.blowup)
+        if isinstance(self.blowup, bool) or not isinstance(self.blowup, (int, float)) or not self.blowup > 0:
+            raise ValueError(f"blowup must be a number > 0 (inf: no divergence test), got {self.blowup!r}")
         _positive("trace_every", self.trace_every, integer=True, nullable=True)
         if isinstance(self.worst_traces, bool) or not isinstance(self.worst_traces, int) or self.worst_traces < 0:
             raise ValueError(f"worst_traces must be an int >= 0, got {self.worst_traces!r}")
@@ -192,12 +193,17 @@ def keywords(fn) -> tuple[set, bool]:
 
 def solver_from(integrator: str = "rk4", **fields):
     """A solver object from its name (``SOLVERS``) and fields; a field the solver does not have
-    is refused (e.g. rtol for rk4, compensated for dopri5), naming the solvers that take it."""
+    is refused (e.g. unroll=2 for dopri5), naming the solvers that take it, unless it is at
+    that solver's default (compensated=False asks for nothing)."""
     check_choice("integrator", integrator, tuple(SOLVERS))
     cls = SOLVERS[integrator]
     own = {f.name for f in dataclasses.fields(cls)}
-    for k in fields:
+    for k in list(fields):
         if k not in own:
+            others = [f for c in SOLVERS.values() for f in dataclasses.fields(c) if f.name == k]
+            if others and all(fields[k] is f.default or fields[k] == f.default for f in others):
+                del fields[k]  # another solver's option at its default: nothing asked for (compensated=False)
+                continue
             takes = [n for n, c in SOLVERS.items() if k in {f.name for f in dataclasses.fields(c)}]
             check_integrator_options(integrator, compensated=bool(fields.get("compensated")))
             raise ValueError(f"{k} is an option of integrator={' / '.join(map(repr, takes))}, not of "

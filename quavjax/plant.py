@@ -1,12 +1,17 @@
 """Translational quadrotor plant (2.3) and the attitude that realises an intermediary U (4.1).
 
-Model variants (static strings):
-  "intermediary":   dv/dt = -(1/m) K v - g e3 + U            (3.1)-(3.2), what the proof covers
-  "ideal_attitude": attitude from (4.1), thrust u_p = m||U|| (3.3), optional thrust and tilt
-                    limits, realised force R(Theta) e3 u_p; differs from U when Uz <= 0.
+Plants (static objects; ``sim.PLANTS`` maps each name in MODELS to one), each with
+``realise(U, plant_x, params, att_noise) -> (accel, thrust, attitude, d plant_x/dt)``:
+  Intermediary ("intermediary"):    dv/dt = -(1/m) K v - g e3 + U    (3.1)-(3.2), what the proof covers
+  IdealAttitude ("ideal_attitude"): attitude from (4.1), thrust u_p = m||U|| (3.3), optional thrust
+                    and tilt limits, realised force R(Theta) e3 u_p; differs from U when Uz <= 0.
+  quavjax.full.Full ("full"): the cascaded quadrotor with attitude and rotor states.
 """
 
 from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
 
 import jax.numpy as jnp
 
@@ -63,21 +68,34 @@ def attitude_from_U(U: jnp.ndarray, yaw) -> jnp.ndarray:
     return jnp.stack([phi, theta, yaw + 0.0 * phi])
 
 
-def realised_input(model: str, U: jnp.ndarray, params):
-    """What the plant actually receives for a requested U: (accel (3,), thrust (), attitude (3,))."""
-    if model == "intermediary":
-        return U, thrust(U, params.m), attitude_from_U(U, params.yaw)
-    if model == "ideal_attitude":
+@dataclasses.dataclass(frozen=True)
+class Intermediary:
+    """The paper's point mass: the plant receives U itself   (3.1)-(3.2), what the proof covers."""
+
+    name: ClassVar[str] = "intermediary"
+    attitude_states: ClassVar[bool] = False
+
+    def realise(self, U, plant_x, params, att_noise=None):
+        """(accel (3,), thrust (), attitude (3,), d plant_x/dt) for a requested U."""
+        return U, thrust(U, params.m), attitude_from_U(U, params.yaw), plant_x
+
+
+@dataclasses.dataclass(frozen=True)
+class IdealAttitude:
+    """Attitude from (4.1), thrust u_p = m ||U|| (3.3), optional thrust and tilt limits; the force
+    R(Theta) e3 u_p is realised at once (no attitude dynamics)."""
+
+    name: ClassVar[str] = "ideal_attitude"
+    attitude_states: ClassVar[bool] = False
+
+    def realise(self, U, plant_x, params, att_noise=None):
         U = U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
         att = attitude_from_U(U, params.yaw)
         up = thrust(U, params.m)
         up = jnp.minimum(up, params.thrust_max)
         lim = params.tilt_max
         att = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])
-        return body_z(att) * up / params.m, up, att
-    if model == "full":
-        raise ValueError("model 'full' has attitude states: its realised input comes from quavjax.full.realise")
-    raise ValueError(f"model must be one of {MODELS}, got {model!r}")
+        return body_z(att) * up / params.m, up, att, plant_x
 
 
 def accel(v: jnp.ndarray, a_in: jnp.ndarray, params) -> jnp.ndarray:

@@ -61,61 +61,64 @@ class Setup(NamedTuple):
     disturbance: Any = None  # None (off) or a static disturbance.Spec (no leaves)
 
 
-def initial_state(params: Params, basis: rbf.Basis, law: str, *, model: str = "intermediary", setup=None) -> State:
+PLANTS = {pl.name: pl for pl in (plant.Intermediary(), plant.IdealAttitude(), full.Full())}  # name -> plant
+assert tuple(PLANTS) == plant.MODELS
+
+
+def plant_of(model):
+    """The plant object of a name in plant.MODELS (or the object itself)."""
+    if isinstance(model, tuple(type(pl) for pl in PLANTS.values())):
+        return model
+    check_choice("model", model, plant.MODELS)
+    return PLANTS[model]
+
+
+def initial_state(params: Params, basis: rbf.Basis, law, *, model="intermediary", setup=None) -> State:
     """y(0). The full model (needs `setup` for U(0)) and a sensor delay add State.inner."""
-    y = State(params.p0, params.v0, controller.init_state(law, params, basis))
+    pl, lw = plant_of(model), controller.law_of(law)
+    y = State(params.p0, params.v0, lw.init_state(params, basis))
     dist = None if setup is None else setup.disturbance
     delay = dist is not None and dist.delay
-    if model not in full.MODELS and not delay:
+    if not pl.attitude_states and not delay:
         return y
     plant_x = ()
-    if model in full.MODELS:
+    if pl.attitude_states:
         if setup is None:
-            raise ValueError("initial_state: model 'full' needs setup (U(0) sets its initial attitude)")
+            raise ValueError(f"initial_state: model {pl.name!r} needs setup (U(0) sets its initial attitude)")
         t0 = jnp.zeros((), jnp.result_type(params.m))
         ideal = setup._replace(disturbance=None)
-        dy = signals_and_rate(t0, y, params, ideal, model="ideal_attitude", law=law)[1]
+        dy = signals_and_rate(t0, y, params, ideal, model="ideal_attitude", law=lw)[1]
 
         def U_of(s):  # U along the ideal_attitude flow from y(0), to first order in s
             ys = jax.tree.map(lambda a, d: a + s * d, y, dy)
             err = controller.errors(ys.p, ys.v, setup.reference(t0 + s), params)
-            return controller.control(law, params, basis, err, ys.adapt)[0]
+            return lw.control(params, basis, err, ys.adapt)[0]
 
-        plant_x = full.init_state(U_of, params)
+        plant_x = pl.initial(U_of, params)
     return y._replace(inner=Inner(plant_x, dist_mod.init_sensor(params) if delay else ()))
 
 
-def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model: str, law: str, stage=None):
-    """(Signals, dy/dt) at time t: one place for the closed-loop equations. stage: the
-    disturbance at t when the caller has it (disturbance.Stage: the Monte Carlo loop), else None."""
+def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model, law, stage=None):
+    """(Signals, dy/dt) at time t: one place for the closed-loop equations. model, law: a plant
+    and a law (objects, or their names). stage: the disturbance at t when the caller has it
+    (disturbance.Stage: the Monte Carlo loop), else None."""
+    pl, lw = plant_of(model), controller.law_of(law)
     ref_t = setup.reference(t)
     err = controller.errors(y.p, y.v, ref_t, params)  # true errors: e1, e2, L2 are reported from these
     dist, inner = setup.disturbance, y.inner
     plant_x, sensor = (inner.plant, inner.sensor) if isinstance(inner, Inner) else ((), ())
     err_c, att_noise, dsensor = err, None, sensor  # err_c: what the controller reads
     if dist is not None:
-        p_m, v_m, att_noise, dsensor = dist_mod.measure(t, y.p, y.v, sensor, params, dist, attitude=model in full.MODELS,
-                                                        stage=stage)
+        p_m, v_m, att_noise, dsensor = dist_mod.measure(t, y.p, y.v, sensor, params, dist,
+                                                        attitude=pl.attitude_states, stage=stage)
         err_c = controller.errors(p_m, v_m, ref_t, params)
-    U, dadapt, S, nn = controller.control(law, params, setup.basis, err_c, y.adapt)
-    if model in full.MODELS:
-        eta_m = om_m = None
-        if att_noise is not None:
-            eta_m, om_m = plant_x.eta + att_noise[:3], plant_x.omega + att_noise[3:]
-        act, dplant = full.realise(U, plant_x, params, eta_meas=eta_m, omega_meas=om_m)
-        a_in, up, att = act.accel_in, act.thrust, plant_x.eta
-    else:
-        a_in, up, att = plant.realised_input(model, U, params)
-        dplant = plant_x
+    U, dadapt, S, nn = lw.control(params, setup.basis, err_c, y.adapt)
+    a_in, up, att, dplant = pl.realise(U, plant_x, params, att_noise)
     dv = plant.accel(y.v, a_in, params)
     if dist is not None and dist.n_gust:
         dv = dv + dist_mod.gust(t, params, dist, stage)  # gusts on top of the constant wind
-    if law == "scalar":
-        adapt_err_sq = (y.adapt - setup.psi_star) ** 2
-    else:
-        adapt_err_sq = jnp.sum(y.adapt * y.adapt) / params.Gamma
-    L2 = theory.lyapunov(err.e1, err.e2, adapt_err_sq)
-    sig = Signals(err.e1, err.e2, err_c.chi, U, a_in, up, att, S, nn, controller.adapt_size(law, y.adapt), L2)
+    L2 = theory.lyapunov(err.e1, err.e2, lw.adapt_error_sq(y.adapt, setup.psi_star, params))
+    sig = Signals(err.e1, err.e2, err_c.chi, U, a_in, up, att, S, nn, lw.size(y.adapt), L2)
     dinner = Inner(dplant, dsensor) if isinstance(inner, Inner) else jax.tree.map(jnp.zeros_like, inner)
     return sig, State(y.v, dv, dadapt, dinner)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import quavjax as q
-from quavjax import controller, disturbance as D, full, integrate, params as P, sim
+from quavjax import controller, disturbance as D, integrate, params as P, sim
 
 HOVER = {"kind": "hover", "point": [0.0, 0.0, 1.0]}
 KW = dict(t_final=0.5, dt=5e-3, save_every=10, reference=HOVER)
@@ -60,7 +60,7 @@ def test_noise_reaches_the_controller():
     assert np.all(np.abs(z0) > 0)
     setup = sim.make_setup(HOVER)
     err = controller.errors(pa.p0 + pa.noise_p * z0, pa.v0, setup.reference(jnp.asarray(0.0)), pa)
-    U0 = controller.control("scalar", pa, setup.basis, err, pa.psi0)[0]
+    U0 = controller.LAWS["scalar"].control(pa, setup.basis, err, pa.psi0)[0]
     np.testing.assert_allclose(np.asarray(noisy.U[0]), np.asarray(U0), rtol=1e-5)
     assert np.max(np.abs(np.asarray(noisy.U[0] - clean.U[0]))) > 0.5  # kappa1 kappa2 = 216 times the noise
     np.testing.assert_array_equal(np.asarray(noisy.e1[0]), np.asarray(clean.e1[0]))  # e1 is the true error
@@ -153,7 +153,6 @@ def test_validation():
     # explicit off: fields ignored, the run equals the clean one
     a = q.simulate(p.replace(gust_std=np.ones(3)), disturbance=False, **KW)
     np.testing.assert_array_equal(np.asarray(a.p), np.asarray(q.simulate(p, **KW).p))
-    assert full.MODELS == ("full",)
 
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import quavjax as q
-from quavjax import full, plant
+from quavjax import full, plant, sim
 
 HOVER = {"kind": "hover", "point": [0.0, 0.0, 1.0]}
 
@@ -82,7 +82,7 @@ def test_commands_equal_ideal_attitude_shaping():
             p = q.paper_params().replace(**lims)
             for _ in range(20):
                 U = jnp.asarray(rng.normal(0, 10, 3))
-                _, up, att = plant.realised_input("ideal_attitude", U, p)
+                _, up, att, _ = plant.IdealAttitude().realise(U, (), p)
                 eta, uc = full.commands(U, p)
                 np.testing.assert_array_equal(np.asarray(eta), np.asarray(att))
                 np.testing.assert_array_equal(float(uc), float(up))
@@ -167,8 +167,8 @@ def test_full_validation():
         q.simulate(p.replace(motor_tau=np.asarray(1e-4)), model="full", t_final=0.01, dt=1e-3)
     with pytest.raises(ValueError, match="inertia"):
         q.simulate(p.replace(inertia=np.array([1e-3, 0.0, 1e-3])), model="full", t_final=0.01, dt=1e-3)
-    with pytest.raises(ValueError, match="full"):
-        plant.realised_input("full", jnp.ones(3), p)
+    with pytest.raises(ValueError, match="model must be one of .*did you mean 'full'"):
+        sim.plant_of("fulll")
 
 
 # --- the paper's own case (issue 13, item 3): quavjax/report/full_case.py, benchmarks/full_paper_case.py ---

@@ -1,10 +1,11 @@
 """The option objects (quavjax.options, quavjax.runner): the same run by objects or by the flat
 keywords of earlier versions, bit for bit; each field checked where the object is made; one
 table (options.FLAT) that maps each flat name to its object; the analyses take the same
-ClosedLoop / RK4 objects."""
+ClosedLoop / RK4 objects; plants and laws are objects, each name in one registry."""
 
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -72,7 +73,8 @@ def test_simulate_takes_the_objects(batch):
     (lambda: q.Dopri5(rtol=-1.0), "rtol must be a finite number > 0"),
     (lambda: q.Dopri5(atol=0.0), "atol must be a finite number > 0 or None"),
     (lambda: q.Dopri5(max_steps=2.5), "max_steps must be an int >= 1"),
-    (lambda: q.Output(blowup=0), "blowup must be a finite number > 0"),
+    (lambda: q.Output(blowup=0), "blowup must be a number > 0"),
+    (lambda: q.Output(blowup=float("nan")), "blowup must be a number > 0"),
     (lambda: q.Output(worst_traces=-1), "worst_traces must be an int >= 0"),
     (lambda: q.Output(trace_every=0), "trace_every must be an int >= 1 or None"),
     (lambda: q.Runner(chunk_size=0), "chunk_size must be an int >= 1 or None"),
@@ -97,6 +99,8 @@ def test_flat_keywords_are_checked_and_said_once(batch):
         q.simulate_batch(batch, t_final=1.0, integrator="dopri5", compensated=True)
     with pytest.raises(ValueError, match="unroll is an option of integrator='rk4', not of 'dopri5'"):
         q.simulate_batch(batch, t_final=1.0, integrator="dopri5", unroll=2)
+    q.options.solver_from("dopri5", compensated=False, unroll=1)  # another solver's defaults: accepted
+    assert q.Output(blowup=float("inf")).blowup == float("inf")  # no divergence test
     with pytest.raises(ValueError, match="integrator must be one of"):
         q.simulate_batch(batch, t_final=1.0, integrator="euler")
     with pytest.raises(ValueError, match="rtol must be a finite number > 0"):  # checked with rk4 too
@@ -165,3 +169,30 @@ def test_the_gain_study_sets_each_scenario_model_in_the_given_loop():
     assert flat.config == obj.config and obj.config["model"] == "ideal_attitude"
     for k in flat.table:
         assert _eq(flat.table[k], obj.table[k]), k
+
+
+def test_plants_and_laws_are_objects_named_by_one_registry_each():
+    import jax.numpy as jnp
+
+    from quavjax import controller, plant, sim
+
+    assert tuple(sim.PLANTS) == plant.MODELS == ("intermediary", "ideal_attitude", "full")
+    assert tuple(controller.LAWS) == ("scalar", "matrix")
+    assert [sim.PLANTS[m].attitude_states for m in plant.MODELS] == [False, False, True]
+    for name, pl in sim.PLANTS.items():
+        assert pl.name == name and sim.plant_of(pl) is pl and sim.plant_of(name) is pl
+    for name, lw in controller.LAWS.items():
+        assert lw.name == name and controller.law_of(lw) is lw
+    with pytest.raises(ValueError, match="law must be one of"):
+        controller.law_of("nn")
+    # the closed loop's equations give the same numbers for a plant / law object and its name
+    p = q.paper_params()
+    setup = sim.make_setup()
+    for model in plant.MODELS:
+        for law in controller.LAWS:
+            y = sim.initial_state(p, setup.basis, law, model=model, setup=setup)
+            a = sim.signals_and_rate(jnp.float32(0.3), y, p, setup, model=model, law=law)
+            b = sim.signals_and_rate(jnp.float32(0.3), y, p, setup, model=sim.PLANTS[model],
+                                     law=controller.LAWS[law])
+            for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+                assert _eq(x, z), (model, law)

@@ -17,12 +17,13 @@ import numpy as np
 
 from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from .. import basis as rbf
+from .. import controller
 from ..choices import choices_in_force
 from ..params import Params, field_names, paper_params
 from ..reference import describe, make_reference
 from ..kernel import Trajectory, simulate
 
-LAWS = ("scalar", "matrix")
+LAWS = tuple(controller.LAWS)  # both laws run
 MODELS = ("intermediary", "ideal_attitude", "full")
 
 # "The NN term is inactive" is claimed only when measured below these (stated in the report):

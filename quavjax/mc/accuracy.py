@@ -46,15 +46,6 @@ from ..integrate import rk4_step
 from ..params import Params, field_names
 
 
-def _models():
-    """The plant models simulate knows (plus the `full` model when that module is present)."""
-    try:
-        from .. import full
-
-        return tuple(plant.MODELS) + tuple(getattr(full, "MODELS", ()))
-    except ImportError:
-        return tuple(plant.MODELS)
-
 
 class DtChoice(NamedTuple):
     dt: float  # the chosen step, t_final / n_steps
@@ -153,7 +144,7 @@ def _check_common(tol, t_final, model, law):
         raise ValueError(f"t_final must be a finite number > 0, got {t_final!r}")
     if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
         raise ValueError(f"tol must be a finite number > 0 [m], got {tol!r}")
-    sim.check_choice("model", model, _models())
+    sim.check_choice("model", model, plant.MODELS)
     sim.check_choice("law", law, controller.LAWS)
 
 

@@ -26,15 +26,6 @@ from .. import controller, plant, sim
 from ..params import Params
 
 
-def _models():
-    """The plant models simulate knows (plus the `full` model when that module is present)."""
-    try:
-        from .. import full
-
-        return tuple(plant.MODELS) + tuple(getattr(full, "MODELS", ()))
-    except ImportError:
-        return tuple(plant.MODELS)
-
 
 SOLVERS = ("tsit5", "dopri5", "dopri8", "bosh3")
 
@@ -139,7 +130,7 @@ def solve_adaptive(
     if not (isinstance(atol, (int, float)) and math.isfinite(atol) and atol > 0):
         raise ValueError(f"atol must be a finite number > 0, got {atol!r}")
     sim.check_choice("solver", solver, SOLVERS)
-    sim.check_choice("model", model, _models())
+    sim.check_choice("model", model, plant.MODELS)
     sim.check_choice("law", law, controller.LAWS)
     if not (isinstance(max_steps, int) and max_steps >= 1):
         raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
