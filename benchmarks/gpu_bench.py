@@ -236,7 +236,7 @@ def _batch_like(a, jax, kw, t_row0):
     import workload
 
     from quavjax.mc import simulate_batch
-    from quavjax.mc.engine import chunk_layout
+    from quavjax.runner import chunk_layout
 
     n = a["n"]
     n_dev = len(jax.devices())

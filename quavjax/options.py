@@ -253,6 +253,26 @@ def from_flat(fn: str, flat: dict, *, loop=None, solver=None, output=None, runne
     return loop, solver, output, runner
 
 
+def take_group(fn: str, cls, obj, flat: dict):
+    """An analysis' option group: ``obj`` (an instance of the dataclass cls), or cls made from
+    the fields of it given by name in ``flat`` (popped from it); both at once is a ValueError."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    kw = {k: flat.pop(k) for k in names if k in flat}
+    if obj is None:
+        return cls(**kw)
+    if kw:
+        raise ValueError(f"{fn}: {', '.join(kw)} set both as keyword(s) and through the {cls.__name__} object; "
+                         "set each once")
+    if not isinstance(obj, cls):
+        raise ValueError(f"{fn}: expected a {cls.__name__}, got {type(obj).__name__}")
+    return obj
+
+
+def field_names(*classes) -> tuple:
+    """The field names of dataclasses (for flat_keywords)."""
+    return tuple(f.name for c in classes for f in dataclasses.fields(c))
+
+
 _LOOP_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ClosedLoop)}
 
 

@@ -196,3 +196,25 @@ def test_plants_and_laws_are_objects_named_by_one_registry_each():
                                      law=controller.LAWS[law])
             for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
                 assert _eq(x, z), (model, law)
+
+
+def test_the_largest_analyses_group_their_own_options_in_objects():
+    from quavjax.analysis.gains import Classify, GainDraws, run_gain_conditions
+    from quavjax.analysis.worstcase import Search, run_worst_case
+
+    kw = dict(t_final=0.5, mc_chunk=8, progress=False)
+    flat = run_worst_case(n_starts=2, n_iters=1, measure_cost=False, **kw)
+    obj = run_worst_case(search=Search(n_starts=2, n_iters=1, measure_cost=False), **kw)
+    assert flat.config == obj.config and flat.worst_value == obj.worst_value
+    with pytest.raises(ValueError, match="n_iters set both as keyword.* and through the Search object"):
+        run_worst_case(search=Search(n_starts=2), n_iters=1, **kw)
+    names, any_kw = options.keywords(run_worst_case)
+    assert not any_kw and {"n_starts", "cem_pop", "measure_cost", "search", "dt", "model"} <= names
+    gk = dict(t_final=0.5, progress=False)
+    a = run_gain_conditions(8, 2, K_range=(0.0, 0.5), track_tol=0.5, dt=0.01, **gk)
+    b = run_gain_conditions(8, 2, draw=GainDraws(K_range=(0.0, 0.5)), classify=Classify(track_tol=0.5),
+                            solver=q.RK4(dt=0.01), **gk)
+    assert a.config == b.config
+    for k in a.table:
+        assert _eq(a.table[k], b.table[k]), k
+    assert {"kappa1_range", "draws", "rate_tol", "classify", "draw"} <= options.keywords(run_gain_conditions)[0]

@@ -57,7 +57,7 @@ from typing import Optional
 
 import numpy as np
 
-from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
+from ..options import RK4, ClosedLoop, field_names, flat_keywords, loop_and_solver, take_group
 from .._meta import jsonable
 from .. import stats
 from ..params import Params, broadcast_batch, paper_params
@@ -201,55 +201,78 @@ class GainResult:
                 "rates": jsonable(self.rates()), "verdicts": self.verdicts()}
 
 
+@dataclasses.dataclass(frozen=True)
+class GainDraws:
+    """What run_gain_conditions draws (NumPy default_rng(seed)): kappa1 ~ U(kappa1_range), kappa2 ~
+    U(kappa2_range), K_i ~ U(K_range) per axis, m ~ U(mass_range), p0 = base p0 + U(-p0_spread,
+    p0_spread)^3, v0 likewise. draws: optional dict replacing some of these draws by given values
+    (kappa1, kappa2, m: shape (n,); K, p0, v0: (n, 3)), e.g. to re-run one reported draw; the
+    others are drawn as without it."""
+
+    kappa1_range: tuple = (0.05, 3.0)
+    kappa2_range: tuple = (0.05, 4.0)
+    K_range: tuple = (0.0, 1.0)
+    mass_range: tuple = (0.3, 1.0)
+    p0_spread: float = 1.0
+    v0_spread: float = 1.0
+    draws: Optional[dict] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Classify:
+    """How each run is classified (module doc): track_tol [m] (tracking), diverge_e1 [m], growth,
+    tail (the window's fraction), rate_tol [1/s] and rate_start (the growth test: diverged if the
+    growth rate of perturbations over [rate_start t_final, t_final] exceeds rate_tol)."""
+
+    track_tol: float = 1.0
+    diverge_e1: float = 1e3
+    growth: float = 2.0
+    tail: float = 0.25
+    rate_tol: float = 1e-4
+    rate_start: float = 0.5
+
+
 # the ClosedLoop / RK4 fields run_gain_conditions takes by name (besides loop= and solver=)
 _FLAT = ('model', 'law', 'reference', 'basis', 'dt')
 _DT, _T_FINAL = 5e-3, 20.0  # its default step and horizon
 
 
-@flat_keywords(_FLAT)
+@flat_keywords(_FLAT + field_names(GainDraws, Classify))
 def run_gain_conditions(
     n: int = 512,
     seed: int = 0,
     *,
-    kappa1_range=(0.05, 3.0),
-    kappa2_range=(0.05, 4.0),
-    K_range=(0.0, 1.0),
-    mass_range=(0.3, 1.0),
-    p0_spread: float = 1.0,
-    v0_spread: float = 1.0,
+    draw: Optional[GainDraws] = None,
+    classify: Optional[Classify] = None,
     thrust_to_weight: float = math.inf,
     tilt_max: float = math.inf,
     base: Optional[Params] = None,
     loop: Optional[ClosedLoop] = None,
     solver: Optional[RK4] = None,
     t_final: float = _T_FINAL,
-    track_tol: float = 1.0,
-    diverge_e1: float = 1e3,
-    growth: float = 2.0,
-    tail: float = 0.25,
-    rate_tol: float = 1e-4,
-    rate_start: float = 0.5,
     level: float = 0.95,
     name: Optional[str] = None,
     chunk_size: Optional[int] = None,
-    draws: Optional[dict] = None,
     progress=None,
     **flat,
 ) -> GainResult:
     """Sample gains across and below Theorem 1's region and classify each run (module doc).
 
-    Draws (NumPy default_rng(seed)): kappa1 ~ U(kappa1_range), kappa2 ~ U(kappa2_range),
-    K_i ~ U(K_range) per axis, m ~ U(mass_range), p0 = base p0 + U(-p0_spread, p0_spread)^3,
-    v0 likewise. thrust_to_weight: thrust_max = ratio * m * g (ideal_attitude only; inf = none);
-    tilt_max [rad]. Everything else from `base` (default: the paper's values).
-    draws: optional dict replacing some of these draws by given values (kappa1, kappa2, m: shape
-    (n,); K, p0, v0: (n, 3)), e.g. to re-run one reported draw; the others are drawn as without it.
-    rate_tol [1/s], rate_start: the growth test (module doc): diverged if the growth rate of
-    perturbations over [rate_start t_final, t_final] exceeds rate_tol.
+    draw: a GainDraws (the ranges drawn from, optional given draws); classify: a Classify (the
+    tolerances of the classes); or their fields by name (kappa1_range=..., track_tol=...).
+    thrust_to_weight: thrust_max = ratio * m * g (ideal_attitude only; inf = none); tilt_max
+    [rad]. Everything else from `base` (default: the paper's values). loop, solver: a
+    quavjax.ClosedLoop and an RK4 (default dt = 5e-3; or their fields by name).
     progress: a line on stderr over the batch's chunks (samples/s, sample-steps/s, ETA); None
     (default) when stderr is a terminal, True forced, False off, or a quavjax.mc.progress.Progress
     to count into (run_gain_study: one line over all scenarios).
     """
+    draw = take_group("run_gain_conditions", GainDraws, draw, flat)
+    classify = take_group("run_gain_conditions", Classify, classify, flat)
+    kappa1_range, kappa2_range, K_range = draw.kappa1_range, draw.kappa2_range, draw.K_range
+    mass_range, p0_spread, v0_spread, draws = draw.mass_range, draw.p0_spread, draw.v0_spread, draw.draws
+    track_tol, diverge_e1, growth, tail = classify.track_tol, classify.diverge_e1, classify.growth, classify.tail
+    rate_tol, rate_start = classify.rate_tol, classify.rate_start
     loop, solver = loop_and_solver('run_gain_conditions', flat, loop, solver, dt=_DT, compensated=False,
                                    takes=_FLAT)
     model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)

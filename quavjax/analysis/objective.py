@@ -143,6 +143,19 @@ def resolve_disturbance(disturbance, params: Params, dt: float):
     return dist_mod.make_spec(disturbance, params, dt)
 
 
+def for_loop(loop, solver, t_final, params=None, *, sup_eps=0.0, thrust_limit=math.inf, tilt_limit=math.inf,
+             weights=None):
+    """The objective's inputs for a quavjax.ClosedLoop and RK4 solver: (SimConfig, the base
+    parameters as arrays (default the paper's), the disturbance Spec, Context, CostWeights)."""
+    from ..params import paper_params
+
+    cfg = SimConfig(t_final=t_final, dt=solver.dt, model=loop.model, law=loop.law)
+    base = (params if params is not None else paper_params()).as_arrays()
+    dspec = resolve_disturbance(loop.disturbance, base, solver.dt)
+    ctx = make_context(loop.reference, loop.basis, loop.psi_star, sup_eps, thrust_limit, tilt_limit, dspec)
+    return cfg, base, dspec, ctx, make_weights(**(weights or {}))
+
+
 def make_weights(**kw) -> CostWeights:
     for k, v in kw.items():
         if k not in CostWeights._fields:

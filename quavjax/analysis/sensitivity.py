@@ -55,7 +55,7 @@ import numpy as np
 from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
 from ..mc.progress import make_progress, progress_enabled
 from ..mc.sampling import sobol_points
-from ..params import VECTOR_FIELDS, Params, field_names, paper_params
+from ..params import VECTOR_FIELDS, Params, field_names
 from ..sim import check_choice
 from . import objective as ob
 
@@ -316,7 +316,7 @@ def run_sensitivity(
     None (default) when stderr is a terminal, True forced, False off (quavjax.mc.progress)."""
     loop, solver = loop_and_solver('run_sensitivity', flat, loop, solver, dt=1e-2, compensated=False,
                                    takes=_FLAT)
-    model, law, reference, basis, disturbance, psi_star = (loop.model, loop.law, loop.reference, loop.basis, loop.disturbance, loop.psi_star)
+    model, law, psi_star = loop.model, loop.law, loop.psi_star
     dt = solver.dt
     check_choice("metric", metric, SENSITIVITY_METRICS)
     progress_enabled(progress)  # refuse a bad value before any work
@@ -338,11 +338,7 @@ def run_sensitivity(
             raise ValueError(f"local_fields: Params has no field(s) {bad}")
     bx = ob.make_box(box if box is not None else
                      {"K": (0.0, 1.0), "m": (0.4, 0.6), "wind": (-1.0, 1.0), "v0": (0.0, 1.0)})
-    cfg = ob.SimConfig(t_final=t_final, dt=dt, model=model, law=law)
-    base = (params if params is not None else paper_params()).as_arrays()
-    dspec = ob.resolve_disturbance(disturbance, base, dt)
-    ctx = ob.make_context(reference, basis, psi_star, sup_eps, disturbance=dspec)
-    w = ob.make_weights(**(weights or {}))
+    cfg, base, dspec, ctx, w = ob.for_loop(loop, solver, t_final, params, sup_eps=sup_eps, weights=weights)
     groups = bx.groups(per_axis)
 
     def fun(z):

@@ -30,16 +30,16 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Optional
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
+from ..options import RK4, ClosedLoop, field_names, flat_keywords, loop_and_solver, take_group
 from ..mc.progress import make_progress, part_length, progress_enabled
-from ..params import Params, paper_params
+from ..params import Params
 from ..kernel import simulate
 from ..sim import check_choice
 from . import objective as ob
@@ -312,48 +312,70 @@ def _check_pos(name, v):
     return float(v)
 
 
+@dataclasses.dataclass(frozen=True)
+class Search:
+    """How run_worst_case searches (each field checked when the search starts).
+
+    n_starts, n_iters, method ("auto" | "gradient" | "cem"), lr: the searchers' budget and step.
+    grad_cost_runs: what one gradient costs in forward runs (for the equal budget), or "measured".
+    zero_tol, explode_ratio, unreliable_frac: when "auto" deems the gradient unreliable (zero,
+    exploding, in more than that fraction of the starts) and falls back to CEM.
+    cem_pop (default: from the budget), cem_elite_frac, cem_smoothing: the cross-entropy method.
+    measure_cost: time value_and_grad against a forward run (informative; needed by "measured").
+    """
+
+    n_starts: int = 16
+    n_iters: int = 30
+    method: str = "auto"
+    lr: float = 0.05
+    grad_cost_runs: Any = 16.0
+    zero_tol: float = 1e-9
+    explode_ratio: float = 1e4
+    unreliable_frac: float = 0.5
+    cem_pop: Optional[int] = None
+    cem_elite_frac: float = 0.2
+    cem_smoothing: float = 0.7
+    measure_cost: bool = True
+
+
 # the ClosedLoop / RK4 fields run_worst_case takes by name (besides loop= and solver=)
 _FLAT = ('model', 'law', 'reference', 'basis', 'disturbance', 'psi_star', 'dt')
 
 
-@flat_keywords(_FLAT)
+@flat_keywords(_FLAT + field_names(Search))
 def run_worst_case(
     params: Optional[Params] = None,
     *,
     metric: str = "ultimate_e1",
     box: Optional[dict] = None,
-    n_starts: int = 16,
-    n_iters: int = 30,
     seed: int = 0,
-    method: str = "auto",
-    lr: float = 0.05,
+    search: Optional[Search] = None,
     loop: Optional[ClosedLoop] = None,
     solver: Optional[RK4] = None,
     t_final: float = 5.0,
     sup_eps: float = 0.0,
     weights: Optional[dict] = None,
-    grad_cost_runs=16.0,
-    zero_tol: float = 1e-9,
-    explode_ratio: float = 1e4,
-    unreliable_frac: float = 0.5,
-    cem_pop: Optional[int] = None,
-    cem_elite_frac: float = 0.2,
-    cem_smoothing: float = 0.7,
     mc_chunk: int = 1024,
-    measure_cost: bool = True,
     progress=None,
     **flat,
 ) -> WorstCaseResult:
     """Search the box for the parameters that maximise `metric`; compare with Monte Carlo at the
     same budget. box: {field: (low, high)} (vector fields per axis or all axes; see
     objective.make_box); default: K in [0, 1]^3 and m in [0.4, 0.6].
+    search: a Search (the searchers' budget and settings; or its fields by name: n_starts=...).
+    loop, solver: a quavjax.ClosedLoop and an RK4 (default dt = 0.01; or their fields by name).
     progress: a line on stderr per searcher (gradient: iterations/s, cem: generations/s, mc:
     samples/s, each with its ETA); None (default) when stderr is a terminal, True forced, False
     off (quavjax.mc.progress). The optimisation loops run in parts of equal length between
     which the line is updated; no result depends on it."""
+    search = take_group("run_worst_case", Search, search, flat)
+    n_starts, n_iters, method, lr = search.n_starts, search.n_iters, search.method, search.lr
+    grad_cost_runs, zero_tol, explode_ratio = search.grad_cost_runs, search.zero_tol, search.explode_ratio
+    unreliable_frac, measure_cost = search.unreliable_frac, search.measure_cost
+    cem_pop, cem_elite_frac, cem_smoothing = search.cem_pop, search.cem_elite_frac, search.cem_smoothing
     loop, solver = loop_and_solver('run_worst_case', flat, loop, solver, dt=1e-2, compensated=False,
                                    takes=_FLAT)
-    model, law, reference, basis, disturbance, psi_star = (loop.model, loop.law, loop.reference, loop.basis, loop.disturbance, loop.psi_star)
+    model, law, reference, basis, psi_star = loop.model, loop.law, loop.reference, loop.basis, loop.psi_star
     dt = solver.dt
     check_choice("metric", metric, WORST_CASE_METRICS)
     check_choice("method", method, METHODS)
@@ -374,11 +396,7 @@ def run_worst_case(
     mc_chunk = _check_pos_int("mc_chunk", mc_chunk)
     progress_enabled(progress)  # refuse a bad value before any work
     bx = ob.make_box(box if box is not None else {"K": (0.0, 1.0), "m": (0.4, 0.6)})
-    cfg = ob.SimConfig(t_final=t_final, dt=dt, model=model, law=law)
-    base = (params if params is not None else paper_params()).as_arrays()
-    dspec = ob.resolve_disturbance(disturbance, base, dt)
-    ctx = ob.make_context(reference, basis, psi_star, sup_eps, disturbance=dspec)
-    w = ob.make_weights(**(weights or {}))
+    cfg, base, dspec, ctx, w = ob.for_loop(loop, solver, t_final, params, sup_eps=sup_eps, weights=weights)
     dtype = jnp.result_type(float)
     lo, hi = jnp.asarray(bx.lo, dtype), jnp.asarray(bx.hi, dtype)
     kw = dict(layout=bx.layout, cfg=cfg)

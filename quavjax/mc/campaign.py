@@ -41,6 +41,7 @@ from typing import Any, Optional, Sequence
 import jax
 
 from . import engine
+from ..runner import DEFAULT_CHUNK, chunk_layout
 from .progress import _fmt_time, progress_enabled
 from .results import Results, _atomic_write_text
 from .store import ChunkStore, _claim, _read_json, pid_alive
@@ -91,11 +92,11 @@ def plan(spec, n: int, seed: int, *, out_dir: str, base=None, chunk_size: Option
     if out_dir is None or not str(out_dir).strip():
         raise ValueError("a campaign needs out_dir: the chunk store its workers share")
     block = min(block_size, n)
-    c = engine.DEFAULT_CHUNK if chunk_size is None else chunk_size
+    c = DEFAULT_CHUNK if chunk_size is None else chunk_size
     if isinstance(c, bool) or not isinstance(c, int) or c < 1:
         raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
-    chunk, n_chunks = engine.chunk_layout(n, min(c, n), block)
-    assert engine.chunk_layout(n, chunk, block) == (chunk, n_chunks)  # a fixed point: workers rebuild it
+    chunk, n_chunks = chunk_layout(n, min(c, n), block)
+    assert chunk_layout(n, chunk, block) == (chunk, n_chunks)  # a fixed point: workers rebuild it
     return Campaign(spec=spec.to_dict(), n=n, seed=int(seed), out_dir=os.path.abspath(out_dir), base=base,
                     options={**options, "block_size": block_size}, chunk=chunk, n_chunks=n_chunks, block=block)
 
@@ -105,7 +106,7 @@ def worker_devices(c: Campaign, available: Optional[int] = None) -> int:
     device's share of a chunk must be a whole number of blocks."""
     available = len(jax.local_devices()) if available is None else available
     for d in range(available, 0, -1):
-        if engine.chunk_layout(c.n, c.chunk, c.block * d) == (c.chunk, c.n_chunks):
+        if chunk_layout(c.n, c.chunk, c.block * d) == (c.chunk, c.n_chunks):
             return d
     return 1
 
@@ -263,7 +264,7 @@ def run_campaign(spec, n: int, seed: int, *, out_dir: str, workers: int = 2, exe
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an int >= 1, got {workers!r}")
     if chunk_size is None:
-        chunk_size = max(1, min(engine.DEFAULT_CHUNK, -(-n // (4 * workers)))) if isinstance(n, int) else None
+        chunk_size = max(1, min(DEFAULT_CHUNK, -(-n // (4 * workers)))) if isinstance(n, int) else None
     c = plan(spec, n, seed, out_dir=out_dir, base=base, chunk_size=chunk_size, **options)
     os.makedirs(c.out_dir, exist_ok=True)
     lock = _lock(c.out_dir, workers)

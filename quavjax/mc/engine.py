@@ -49,7 +49,7 @@ from . import shared_step
 from .. import disturbance as dist_mod
 from ..kernel import _one_sample
 from ..options import FLAT, ClosedLoop, Dopri5, Output, flat_keywords, from_flat
-from ..runner import DEFAULT_CHUNK, Runner, chunk_layout  # noqa: F401 (the campaign's, benchmarks')
+from ..runner import Runner
 from .results import Results, TraceParts, param_columns
 
 from .status import STATUS_NAMES
