@@ -30,7 +30,7 @@ from . import disturbance as dist_mod
 from . import sim
 from .integrate import kahan_add, rk4_increment
 from .mc.status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK
-from .options import RK4, ClosedLoop, flat_keywords, from_flat
+from .options import RK4, ClosedLoop, field_names, flat_keywords, from_flat
 from .params import Params
 
 
@@ -181,7 +181,7 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
     return out, recs
 
 
-_SIMULATE_FLAT = ("model", "law", "reference", "basis", "psi_star", "disturbance", "dt", "compensated")
+_SIMULATE_FLAT = field_names(ClosedLoop) + ("dt", "compensated")  # the fields simulate takes by name
 
 
 class Trajectory(NamedTuple):

@@ -30,6 +30,7 @@ import math
 from typing import Any, ClassVar, Optional
 
 from . import controller, plant
+from .runner import Runner
 from .sim import check_choice, check_integrator_options, did_you_mean
 
 
@@ -154,12 +155,17 @@ class Output:
             raise ValueError(f"worst_by must be a metric column name, got {self.worst_by!r}")
 
 
-# the flat keywords of simulate / simulate_batch, each the field of one object
+def field_names(*classes) -> tuple:
+    """The field names of dataclasses, in order, each once (for FLAT and flat_keywords)."""
+    return tuple(dict.fromkeys(f.name for c in classes for f in dataclasses.fields(c)))
+
+
+# the flat keywords of simulate / simulate_batch: each a field of one object (integrator: the solver's name)
 FLAT = {
-    **{f: "loop" for f in ("model", "law", "reference", "basis", "psi_star", "disturbance")},
-    **{f: "solver" for f in ("dt", "compensated", "unroll", "integrator", "rtol", "atol", "max_steps")},
-    **{f: "output" for f in ("metrics", "blowup", "save_traces", "trace_every", "worst_traces", "worst_by")},
-    **{f: "runner" for f in ("chunk_size", "block_size", "devices", "out_dir", "progress", "on_chunk")},
+    **dict.fromkeys(field_names(ClosedLoop), "loop"),
+    **dict.fromkeys(("integrator",) + field_names(RK4, Dopri5), "solver"),
+    **dict.fromkeys(field_names(Output), "output"),
+    **dict.fromkeys(field_names(Runner), "runner"),
 }
 
 
@@ -218,8 +224,6 @@ def from_flat(fn: str, flat: dict, *, loop=None, solver=None, output=None, runne
     is a TypeError (as Python's own); a keyword whose object was also given is a ValueError
     (say it once). Missing objects are their defaults (the solver: ``default_solver``, else
     RK4()), with the flat fields set. ``allowed``: the flat names fn takes (default: all)."""
-    from .runner import Runner
-
     allowed = FLAT if allowed is None else allowed
     for k in flat:
         if k not in allowed:
@@ -266,11 +270,6 @@ def take_group(fn: str, cls, obj, flat: dict):
     if not isinstance(obj, cls):
         raise ValueError(f"{fn}: expected a {cls.__name__}, got {type(obj).__name__}")
     return obj
-
-
-def field_names(*classes) -> tuple:
-    """The field names of dataclasses (for flat_keywords)."""
-    return tuple(f.name for c in classes for f in dataclasses.fields(c))
 
 
 _LOOP_DEFAULTS = {f.name: f.default for f in dataclasses.fields(ClosedLoop)}
