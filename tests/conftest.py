@@ -42,6 +42,7 @@ SLOW_FIRST = (
     "test_gpu_bench.py",
     "test_kernel.py",
     "test_disturbance.py",
+    "test_options.py",
     "test_mc_engine.py",
 )
 
