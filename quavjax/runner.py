@@ -10,7 +10,6 @@ instead of recomputing them.
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from typing import Any, Callable, Optional
 
@@ -44,6 +43,15 @@ def local_devices(devices):
     if not devices:
         raise ValueError("devices must be None, an int >= 1 or a non-empty list of jax devices")
     return devices
+
+
+def _fetch(out, names, lo, hi) -> dict:
+    """The columns ``names`` of one chunk's per-device outputs, on the host, padding cut off."""
+    return {k: np.concatenate([np.asarray(o[k]) for o in out])[: hi - lo] for k in names}
+
+
+def _write(st, i, cols, lo, hi):
+    st.write(i, {**cols, "sample_index": np.arange(lo, hi, dtype=np.int64)})
 
 
 def _count(name, val, nullable=False):
@@ -141,7 +149,7 @@ class Runner:
             if j == 0:
                 jax.block_until_ready(out)
             pending = launch(todo[j + 1]) if j + 1 < len(todo) else None
-            cols = {k: np.concatenate([np.asarray(o[k]) for o in out])[: hi - lo] for k in names}
+            cols = _fetch(out, names, lo, hi)
             now = time.perf_counter()
             if t_first is None:
                 t_first, t_after_first = now - t_start, now
@@ -150,7 +158,7 @@ class Runner:
                 computed += hi - lo
                 bar.update(hi - lo)
             if st is not None:
-                st.write(i, {**cols, "sample_index": np.arange(lo, hi, dtype=np.int64)})
+                _write(st, i, cols, lo, hi)
             put(cols, lo, hi)
             if self.on_chunk is not None:
                 self.on_chunk(i, n_chunks)
@@ -180,15 +188,11 @@ class Runner:
         for j, i in enumerate(todo):
             out, lo, hi = pending
             pending = launch(todo[j + 1]) if j + 1 < len(todo) else None
-            cols = {k: np.concatenate([np.asarray(o[k]) for o in out])[: hi - lo] for k in names}
+            cols = _fetch(out, names, lo, hi)
             (bar.warm if j == 0 else bar.update)(hi - lo)
-            st.write(i, {**cols, "sample_index": np.arange(lo, hi, dtype=np.int64)})
+            _write(st, i, cols, lo, hi)
             if self.on_chunk is not None:
                 self.on_chunk(i, n_chunks)
         bar.close()
         return {"computed": todo, "already_there": [i for i in share_of if i in there], "n_chunks": n_chunks,
                 "chunk": chunk, "key": st.key}
-
-    @property
-    def abs_out_dir(self) -> Optional[str]:
-        return None if self.out_dir is None else os.path.abspath(self.out_dir)

@@ -484,7 +484,7 @@ class BoundCheckResult:
 
 
 # the ClosedLoop / RK4 fields run_bound_check takes by name (besides loop= and solver=)
-_FLAT = ('model', 'law', 'reference', 'basis', 'dt', 'compensated')
+_FLAT = ("model", "law", "reference", "basis", "dt", "compensated")
 
 
 @flat_keywords(_FLAT)
@@ -526,7 +526,7 @@ def run_bound_check(
     per chunk; None (default) when stderr is a terminal, True forced, False off
     (quavjax.mc.progress).
     """
-    loop, solver = loop_and_solver('run_bound_check', flat, loop, solver, dt=1e-3, compensated=False,
+    loop, solver = loop_and_solver("run_bound_check", flat, loop, solver, dt=1e-3, compensated=False,
                                    takes=_FLAT)
     model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)
     dt = solver.dt

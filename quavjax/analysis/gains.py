@@ -233,7 +233,7 @@ class Classify:
 
 
 # the ClosedLoop / RK4 fields run_gain_conditions takes by name (besides loop= and solver=)
-_FLAT = ('model', 'law', 'reference', 'basis', 'dt')
+_FLAT = ("model", "law", "reference", "basis", "dt")
 _DT, _T_FINAL = 5e-3, 20.0  # its default step and horizon
 
 
@@ -273,7 +273,7 @@ def run_gain_conditions(
     mass_range, p0_spread, v0_spread, draws = draw.mass_range, draw.p0_spread, draw.v0_spread, draw.draws
     track_tol, diverge_e1, growth, tail = classify.track_tol, classify.diverge_e1, classify.growth, classify.tail
     rate_tol, rate_start = classify.rate_tol, classify.rate_start
-    loop, solver = loop_and_solver('run_gain_conditions', flat, loop, solver, dt=_DT, compensated=False,
+    loop, solver = loop_and_solver("run_gain_conditions", flat, loop, solver, dt=_DT, compensated=False,
                                    takes=_FLAT)
     model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)
     dt = solver.dt

@@ -50,7 +50,7 @@ from .. import controller, plant, theory
 from ..kernel import _one_sample
 from ..mc.metrics import ultimate_start
 from ..mc.status import STATUS_OK
-from ..params import Params
+from ..params import Params, paper_params
 from ..sim import Setup, check_choice, make_setup, steps_for
 
 METRICS = (
@@ -147,8 +147,6 @@ def for_loop(loop, solver, t_final, params=None, *, sup_eps=0.0, thrust_limit=ma
              weights=None):
     """The objective's inputs for a quavjax.ClosedLoop and RK4 solver: (SimConfig, the base
     parameters as arrays (default the paper's), the disturbance Spec, Context, CostWeights)."""
-    from ..params import paper_params
-
     cfg = SimConfig(t_final=t_final, dt=solver.dt, model=loop.model, law=loop.law)
     base = (params if params is not None else paper_params()).as_arrays()
     dspec = resolve_disturbance(loop.disturbance, base, solver.dt)

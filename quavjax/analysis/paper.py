@@ -193,7 +193,7 @@ def steady_offset(tr: Trajectory, params: Params, ref) -> dict:
 
 
 # the ClosedLoop / RK4 fields run_paper takes by name (besides loop= and solver=)
-_FLAT = ('model', 'law', 'reference', 'basis', 'dt', 'compensated')
+_FLAT = ("model", "law", "reference", "basis", "dt", "compensated")
 
 
 @flat_keywords(_FLAT)
@@ -212,7 +212,7 @@ def run_paper(
     law: the primary law (Figures 2-4 and the variants); the other law runs for the comparison.
     compensated: Kahan-compensated RK4 update (keeps float32 roundoff out of the steady-state
     insets; about 5e-6 m against float64 instead of 5e-5 m)."""
-    loop, solver = loop_and_solver('run_paper', flat, loop, solver, dt=1e-3, compensated=True,
+    loop, solver = loop_and_solver("run_paper", flat, loop, solver, dt=1e-3, compensated=True,
                                    takes=_FLAT)
     model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)
     dt = solver.dt

@@ -280,7 +280,7 @@ def local_sensitivity(base: Params, ctx, cfg, metric: str, weights, fields=None)
 
 
 # the ClosedLoop / RK4 fields run_sensitivity takes by name (besides loop= and solver=)
-_FLAT = ('model', 'law', 'reference', 'basis', 'disturbance', 'psi_star', 'dt')
+_FLAT = ("model", "law", "reference", "basis", "disturbance", "psi_star", "dt")
 
 
 @flat_keywords(_FLAT)
@@ -314,7 +314,7 @@ def run_sensitivity(
     where replicates >= 2, percentile bootstrap over rows (n_boot resamples) where 1.
     progress: a line on stderr over the n (k + 2) runs (samples/s, ETA), updated per chunk;
     None (default) when stderr is a terminal, True forced, False off (quavjax.mc.progress)."""
-    loop, solver = loop_and_solver('run_sensitivity', flat, loop, solver, dt=1e-2, compensated=False,
+    loop, solver = loop_and_solver("run_sensitivity", flat, loop, solver, dt=1e-2, compensated=False,
                                    takes=_FLAT)
     model, law, psi_star = loop.model, loop.law, loop.psi_star
     dt = solver.dt

@@ -199,7 +199,7 @@ def _stats(c: np.ndarray) -> dict:
 
 
 # the ClosedLoop / RK4 fields run_tuning takes by name (besides loop= and solver=)
-_FLAT = ('model', 'law', 'reference', 'basis', 'disturbance', 'dt')
+_FLAT = ("model", "law", "reference", "basis", "disturbance", "dt")
 
 
 @flat_keywords(_FLAT)
@@ -234,7 +234,7 @@ def run_tuning(
     runs (samples/s); None (default) when stderr is a terminal, True forced, False off
     (quavjax.mc.progress). The optimisation runs in parts of equal length between which the
     line is updated; no result depends on it."""
-    loop, solver = loop_and_solver('run_tuning', flat, loop, solver, dt=1e-2, compensated=False,
+    loop, solver = loop_and_solver("run_tuning", flat, loop, solver, dt=1e-2, compensated=False,
                                    takes=_FLAT)
     model, law, reference, basis, disturbance = (loop.model, loop.law, loop.reference, loop.basis, loop.disturbance)
     dt = solver.dt

@@ -339,7 +339,7 @@ class Search:
 
 
 # the ClosedLoop / RK4 fields run_worst_case takes by name (besides loop= and solver=)
-_FLAT = ('model', 'law', 'reference', 'basis', 'disturbance', 'psi_star', 'dt')
+_FLAT = ("model", "law", "reference", "basis", "disturbance", "psi_star", "dt")
 
 
 @flat_keywords(_FLAT + field_names(Search))
@@ -373,7 +373,7 @@ def run_worst_case(
     grad_cost_runs, zero_tol, explode_ratio = search.grad_cost_runs, search.zero_tol, search.explode_ratio
     unreliable_frac, measure_cost = search.unreliable_frac, search.measure_cost
     cem_pop, cem_elite_frac, cem_smoothing = search.cem_pop, search.cem_elite_frac, search.cem_smoothing
-    loop, solver = loop_and_solver('run_worst_case', flat, loop, solver, dt=1e-2, compensated=False,
+    loop, solver = loop_and_solver("run_worst_case", flat, loop, solver, dt=1e-2, compensated=False,
                                    takes=_FLAT)
     model, law, reference, basis, psi_star = loop.model, loop.law, loop.reference, loop.basis, loop.psi_star
     dt = solver.dt

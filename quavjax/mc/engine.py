@@ -353,7 +353,7 @@ def simulate_batch(
         "meta": _json_safe(meta or {}),
     }
     if st is not None:
-        metadata["out_dir"] = runner.abs_out_dir
+        metadata["out_dir"] = os.path.abspath(runner.out_dir)
     res = Results(table=table, traces=traces, metadata=metadata)
     if st is not None:
         res.to_npz(os.path.join(runner.out_dir, "results.npz"))
