@@ -402,7 +402,7 @@ def w_answer_quavjax_dopri5(a):
     t0 = time.perf_counter()
     for rtol in a["rtols"]:
         chk = accuracy.check_accuracy(pb, 0.01 if final_only else gdt, t_final=t_final, subsample=16, seed=0, integrator="dopri5",
-                                      integrator_rtol=rtol)
+                                      rtol=rtol)
         tried.append((rtol, chk["max_pos_error"]))
         if chk["max_pos_error"] <= tol:
             chosen = (rtol, chk["max_pos_error"])

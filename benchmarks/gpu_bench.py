@@ -283,7 +283,7 @@ def w_answer(a):
     steps = np.asarray(res.table["n_accepted"]) + np.asarray(res.table["n_rejected"])
     t0 = time.perf_counter()
     chk = check_accuracy(pb, grid, t_final=t_final, subsample=a["check_samples"], seed=0, integrator="dopri5",
-                         integrator_rtol=rtol, table=res.table)
+                         rtol=rtol, table=res.table)
     check_s = time.perf_counter() - t0
     tc = chk.get("table_check") or {}
     out.update({

@@ -47,6 +47,33 @@ def test_choose_dt_meets_tolerance_checked_against_scipy():
     assert chk2["max_pos_error"] > tol
 
 
+def test_check_accuracy_takes_the_runs_objects():
+    """The run's ClosedLoop and solver, or their flat names, check the same run; the tight solve
+    is its own object (a string solver= or a reference rtol= of the old signature is refused)."""
+    import quavjax as q
+    from quavjax.mc import TightSolve
+
+    pytest.importorskip("scipy")
+    pb = _batch(6, seed=4)
+    kw = dict(t_final=0.5, subsample=3, seed=0)
+    flat = accuracy.check_accuracy(pb, 0.05, model="ideal_attitude", compensated=True, **kw)
+    obj = accuracy.check_accuracy(pb, loop=q.ClosedLoop(model="ideal_attitude"),
+                                  solver=q.RK4(dt=0.05, compensated=True), tight=TightSolve(rtol=1e-12), **kw)
+    assert flat["per_sample_max"] == obj["per_sample_max"] and flat["compensated"] and obj["dt"] == 0.05
+    coarse = accuracy.check_accuracy(pb, 0.05, tight=TightSolve(rtol=1e-6, atol=1e-6), **kw)
+    assert "rtol=1e-06" in coarse["reference_solver"]
+    with pytest.raises(ValueError, match="tight=TightSolve"):
+        accuracy.check_accuracy(pb, 0.05, solver="scipy", **kw)
+    with pytest.raises(ValueError, match="tolerances of a dopri5 run"):
+        accuracy.check_accuracy(pb, 0.05, rtol=1e-10, **kw)
+    with pytest.raises(ValueError, match="dt set both"):
+        accuracy.check_accuracy(pb, 0.05, solver=q.RK4(dt=0.01), **kw)
+    with pytest.raises(ValueError, match="method"):
+        TightSolve(method="radau")
+    with pytest.raises(TypeError, match="unexpected keyword argument 'integrator_rtol'"):
+        accuracy.check_accuracy(pb, 0.05, integrator_rtol=1e-6, **kw)
+
+
 def test_pick_subsample_and_validation():
     pb = _batch(50, seed=2)
     idx = accuracy.pick_subsample(pb, 8, seed=3)

@@ -218,3 +218,38 @@ def test_the_largest_analyses_group_their_own_options_in_objects():
     for k in a.table:
         assert _eq(a.table[k], b.table[k]), k
     assert {"kappa1_range", "draws", "rate_tol", "classify", "draw"} <= options.keywords(run_gain_conditions)[0]
+
+
+def test_tuning_sensitivity_and_the_bound_check_group_their_options_too():
+    from quavjax.analysis.bounds import BoundFit, run_bound_check
+    from quavjax.analysis.sensitivity import Sobol, run_sensitivity
+    from quavjax.analysis.tuning import Training, run_tuning
+
+    # a group's fields reach the same checks as the flat names, and are refused given both ways
+    for flat_call, obj_call, match in (
+        (lambda: run_tuning(seed=3, test_seed=3), lambda: run_tuning(seed=3, train=Training(test_seed=3)),
+         "test_seed must differ"),
+        (lambda: run_sensitivity(interval="normal"), lambda: run_sensitivity(sobol=Sobol(interval="normal")),
+         "interval"),
+        (lambda: run_bound_check(psi_choices=("best",), t_final=0.1, dt=0.02),
+         lambda: run_bound_check(fit=BoundFit(psi_choices=("best",)), t_final=0.1, dt=0.02), "psi_choices"),
+    ):
+        for call in (flat_call, obj_call):
+            with pytest.raises(ValueError, match=match):
+                call()
+    with pytest.raises(ValueError, match="n_iters set both as keyword.* and through the Training object"):
+        run_tuning(train=Training(), n_iters=2)
+    with pytest.raises(ValueError, match="expected a Sobol"):
+        run_sensitivity(sobol=Training())
+    for fn, group, names in ((run_tuning, "train", {"n_train", "test_seed", "lr"}),
+                             (run_sensitivity, "sobol", {"n", "replicates", "per_axis"}),
+                             (run_bound_check, "fit", {"omega", "min_c_steps", "level"})):
+        declared, any_kw = options.keywords(fn)
+        assert not any_kw and {group, "dt", "model"} | names <= declared, fn.__name__
+    # and the same run either way, bit for bit
+    kw = dict(t_final=1.0, dt=0.02, n_traces=1, save_every=5, progress=False)
+    a = run_bound_check(q.paper_params(), psi_choices=("zero", "ridge"), tail_frac=0.5, **kw)
+    b = run_bound_check(q.paper_params(), fit=BoundFit(psi_choices=("zero", "ridge"), tail_frac=0.5), **kw)
+    assert a.config == b.config
+    for k in a.table:
+        assert _eq(a.table[k], b.table[k]), k

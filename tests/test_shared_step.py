@@ -127,8 +127,8 @@ def test_shared_step_traces_and_accuracy_check(batch):
     good = [i for i in range(8) if i not in UNSTABLE and i != NONFINITE]  # stable samples
     sub = jax.tree.map(lambda a: np.asarray(a)[good], batch)
     with jax.enable_x64(True):
-        acc = mc.check_accuracy(sub, 0.01, t_final=0.5, subsample=4, integrator="dopri5", integrator_rtol=1e-6,
-                                integrator_atol=1e-8, dtype="float64")
+        acc = mc.check_accuracy(sub, 0.01, t_final=0.5, subsample=4, integrator="dopri5", rtol=1e-6, atol=1e-8,
+                                dtype="float64")
     assert acc["steps"]["accepted"] > 0 and "dopri5" in acc["integrator"]
     assert 0 < acc["max_pos_error"] < 1e-5
 

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
+from ..options import RK4, ClosedLoop, field_names as option_fields, flat_keywords, loop_and_solver, take_group
 from .._meta import jsonable
 from .. import basis as rbf
 from .. import controller, plant, theory
@@ -484,24 +484,42 @@ class BoundCheckResult:
 
 
 # the ClosedLoop / RK4 fields run_bound_check takes by name (besides loop= and solver=)
+@dataclasses.dataclass(frozen=True)
+class BoundFit:
+    """How run_bound_check builds and checks the bound (each field checked when the check starts).
+
+    omega: "visited" or dict(low, high, n_points=4096, seed=0) (a box in chi-space).
+    psi_choices: any of "zero", "ridge", "min_c" (in the order given).
+    omega_every: decimation of the chi collected for the Psi fits (pass 1); default: about 500
+        points per run (the sup in c is taken over every integration step in pass 2 anyway).
+    ridge: per-point ridge weight of the least-squares fit; min_c_steps: the Adam steps of the
+        "min_c" fit (fit_min_c).
+    tail_frac: "ultimate" = t >= tail_frac * t_final.
+    ineq_rtol: the roundoff tolerance of the pointwise inequality (default 1e4 machine epsilon).
+    level: the confidence level of the violation rates' intervals.
+    """
+
+    omega: Any = "visited"
+    psi_choices: Sequence[str] = PSI_CHOICES
+    omega_every: Optional[int] = None
+    ridge: float = 1e-2
+    min_c_steps: int = 400
+    tail_frac: float = 0.75
+    ineq_rtol: Optional[float] = None
+    level: float = 0.95
+
+
 _FLAT = ("model", "law", "reference", "basis", "dt", "compensated")
 
 
-@flat_keywords(_FLAT)
+@flat_keywords(_FLAT + option_fields(BoundFit))
 def run_bound_check(
     params=None,
     *,
     loop: Optional[ClosedLoop] = None,
     solver: Optional[RK4] = None,
     t_final: float = 20.0,
-    omega="visited",
-    psi_choices: Sequence[str] = PSI_CHOICES,
-    omega_every: Optional[int] = None,
-    ridge: float = 1e-2,
-    min_c_steps: int = 400,
-    tail_frac: float = 0.75,
-    ineq_rtol: Optional[float] = None,
-    level: float = 0.95,
+    fit: Optional[BoundFit] = None,
     n_traces: int = 2,
     save_every: int = 10,
     max_counterexample_traces: int = 5,
@@ -512,13 +530,10 @@ def run_bound_check(
     """Check Theorem 1 on one sample or a batch (see the module docstring).
 
     params: None (the paper's case), a Params, or a batched Params.
-    omega: "visited" or dict(low, high, n_points=4096, seed=0) (a box in chi-space).
-    psi_choices: any of "zero", "ridge", "min_c" (in the order given).
-    omega_every: decimation of the chi collected for the Psi fits (pass 1); default: about 500
-        points per run (the sup in c is taken over every integration step in pass 2 anyway).
-    basis: a quavjax.basis.Basis, a dict for quavjax.basis.make_basis (kind=..., count=...), or None.
-    ridge: per-point ridge weight of the least-squares fit.
-    tail_frac: "ultimate" = t >= tail_frac * t_final.
+    fit: a BoundFit (Omega, the Psi choices and fits, tolerances; or its fields by name: omega=...).
+    loop, solver: a quavjax.ClosedLoop and an RK4 (default dt = 1e-3; or their fields by name);
+        the loop's basis: a quavjax.basis.Basis, a dict for quavjax.basis.make_basis
+        (kind=..., count=...), or None.
     c_override: (for tests / what-ifs) a scalar or (N, C) array replacing c in every check,
         e.g. a too-small c to see the check fire.
     n_traces: samples (the first ones) whose trace is re-simulated for the figures.
@@ -526,6 +541,9 @@ def run_bound_check(
     per chunk; None (default) when stderr is a terminal, True forced, False off
     (quavjax.mc.progress).
     """
+    fit = take_group("run_bound_check", BoundFit, fit, flat)
+    omega, psi_choices, omega_every, ridge = fit.omega, fit.psi_choices, fit.omega_every, fit.ridge
+    min_c_steps, tail_frac, ineq_rtol, level = fit.min_c_steps, fit.tail_frac, fit.ineq_rtol, fit.level
     loop, solver = loop_and_solver("run_bound_check", flat, loop, solver, dt=1e-3, compensated=False,
                                    takes=_FLAT)
     model, law, reference, basis = (loop.model, loop.law, loop.reference, loop.basis)

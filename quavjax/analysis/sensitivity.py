@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
+from ..options import RK4, ClosedLoop, field_names as option_fields, flat_keywords, loop_and_solver, take_group
 from ..mc.progress import make_progress, progress_enabled
 from ..mc.sampling import sobol_points
 from ..params import VECTOR_FIELDS, Params, field_names
@@ -283,19 +283,32 @@ def local_sensitivity(base: Params, ctx, cfg, metric: str, weights, fields=None)
 _FLAT = ("model", "law", "reference", "basis", "disturbance", "psi_star", "dt")
 
 
-@flat_keywords(_FLAT)
+@dataclasses.dataclass(frozen=True)
+class Sobol:
+    """How run_sensitivity samples and estimates (each field checked when the analysis starts).
+
+    n: rows in all, split over `replicates` independent scrambled Sobol sets (n / replicates a
+    power of 2 keeps each a net); interval ("auto" | "replicates" | "bootstrap"): "auto" = Student-t over the
+    replicates (jackknife) where replicates >= 2, percentile bootstrap over rows (n_boot
+    resamples) where 1; conf: the intervals' level; per_axis: one factor per vector axis.
+    """
+
+    n: int = 256
+    replicates: int = DEFAULT_REPLICATES
+    interval: str = "auto"
+    n_boot: int = 200
+    conf: float = 0.95
+    per_axis: bool = False
+
+
+@flat_keywords(_FLAT + option_fields(Sobol))
 def run_sensitivity(
     params: Optional[Params] = None,
     *,
     metric: str = "ultimate_e1",
     box: Optional[dict] = None,
-    n: int = 256,
     seed: int = 0,
-    n_boot: int = 200,
-    conf: float = 0.95,
-    replicates: int = DEFAULT_REPLICATES,
-    interval: str = "auto",
-    per_axis: bool = False,
+    sobol: Optional[Sobol] = None,
     loop: Optional[ClosedLoop] = None,
     solver: Optional[RK4] = None,
     t_final: float = 5.0,
@@ -313,7 +326,12 @@ def run_sensitivity(
     power of 2 keeps each a net); interval "auto" = Student-t over the replicates (jackknife)
     where replicates >= 2, percentile bootstrap over rows (n_boot resamples) where 1.
     progress: a line on stderr over the n (k + 2) runs (samples/s, ETA), updated per chunk;
-    None (default) when stderr is a terminal, True forced, False off (quavjax.mc.progress)."""
+    None (default) when stderr is a terminal, True forced, False off (quavjax.mc.progress).
+    sobol: a Sobol (rows, replicates, intervals; or its fields by name: n=..., replicates=...).
+    loop, solver: a quavjax.ClosedLoop and an RK4 (default dt = 0.01; or their fields by name)."""
+    sobol = take_group("run_sensitivity", Sobol, sobol, flat)
+    n, replicates, interval, n_boot = sobol.n, sobol.replicates, sobol.interval, sobol.n_boot
+    conf, per_axis = sobol.conf, sobol.per_axis
     loop, solver = loop_and_solver("run_sensitivity", flat, loop, solver, dt=1e-2, compensated=False,
                                    takes=_FLAT)
     model, law, psi_star = loop.model, loop.law, loop.psi_star

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..options import RK4, ClosedLoop, flat_keywords, loop_and_solver
+from ..options import RK4, ClosedLoop, field_names as option_fields, flat_keywords, loop_and_solver, take_group
 from ..mc.progress import make_progress, part_length, progress_enabled
 from ..params import Params, field_names, paper_params
 from ..sim import check_choice
@@ -198,25 +198,37 @@ def _stats(c: np.ndarray) -> dict:
                 max=float(fin.max()), n_nonfinite=int(c.size - fin.size))
 
 
+@dataclasses.dataclass(frozen=True)
+class Training:
+    """How run_tuning trains (each field checked when the tuning starts).
+
+    objective ("mean" | "softmax") and temperature (the softmax's): the cost over
+    the training batch; n_train, n_test: training and held-out sample counts; test_seed: the
+    held-out set's seed (default: seed + 1); n_iters, lr: the Adam iterations and step.
+    """
+
+    objective: str = "mean"
+    temperature: float = 0.1
+    n_train: int = 32
+    n_test: int = 256
+    test_seed: Optional[int] = None
+    n_iters: int = 60
+    lr: float = 0.05
+
+
 # the ClosedLoop / RK4 fields run_tuning takes by name (besides loop= and solver=)
 _FLAT = ("model", "law", "reference", "basis", "disturbance", "dt")
 
 
-@flat_keywords(_FLAT)
+@flat_keywords(_FLAT + option_fields(Training))
 def run_tuning(
     params: Optional[Params] = None,
     *,
     box: Optional[dict] = None,
     gains: Sequence[str] = ("kappa1", "kappa2", "gamma", "beta"),
     bounds: Optional[dict] = None,
-    objective: str = "mean",
-    temperature: float = 0.1,
-    n_train: int = 32,
-    n_test: int = 256,
     seed: int = 0,
-    test_seed: Optional[int] = None,
-    n_iters: int = 60,
-    lr: float = 0.05,
+    train: Optional[Training] = None,
     loop: Optional[ClosedLoop] = None,
     solver: Optional[RK4] = None,
     t_final: float = 5.0,
@@ -233,7 +245,12 @@ def run_tuning(
     progress: a line on stderr over the optimisation (iterations/s, ETA), then over the held-out
     runs (samples/s); None (default) when stderr is a terminal, True forced, False off
     (quavjax.mc.progress). The optimisation runs in parts of equal length between which the
-    line is updated; no result depends on it."""
+    line is updated; no result depends on it.
+    train: a Training (objective, sample counts, iterations; or its fields by name: n_iters=...).
+    loop, solver: a quavjax.ClosedLoop and an RK4 (default dt = 0.01; or their fields by name)."""
+    train = take_group("run_tuning", Training, train, flat)
+    objective, temperature, n_iters, lr = train.objective, train.temperature, train.n_iters, train.lr
+    n_train, n_test, test_seed = train.n_train, train.n_test, train.test_seed
     loop, solver = loop_and_solver("run_tuning", flat, loop, solver, dt=1e-2, compensated=False,
                                    takes=_FLAT)
     model, law, reference, basis, disturbance = (loop.model, loop.law, loop.reference, loop.basis, loop.disturbance)

@@ -362,7 +362,7 @@ def _run_mc(ctx: Context):
         loop, solver, output, runner = from_flat("mc", {k: flat.pop(k) for k in list(flat) if k in FLAT})
         results = mc.simulate_batch(batch, loop, solver, output=output, runner=runner, **flat)
     if m["check_accuracy"]:  # the achieved error, measured after the run against a tight solve
-        extra = ({"integrator": "dopri5", "integrator_rtol": adaptive["rtol"]} if adaptive
+        extra = ({"integrator": "dopri5", "rtol": adaptive["rtol"]} if adaptive
                  else {"compensated": kw["compensated"]})
         acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"], table=results.table,
                                 **extra, **structural)

@@ -1,7 +1,7 @@
 """Monte Carlo engine: uncertainty specs, sampling designs, ``simulate_batch`` with streaming
 metrics (chunked, sharded over local devices, resumable), result tables and summaries."""
 
-from .accuracy import check_accuracy, choose_dt
+from .accuracy import TightSolve, check_accuracy, choose_dt
 from .engine import run, simulate_batch
 from .status import STATUS_NAMES
 from .metrics import Ctx, Metric, default_metrics
@@ -17,6 +17,7 @@ __all__ = [
     "Results",
     "STATUS_NAMES",
     "UncertaintySpec",
+    "TightSolve",
     "check_accuracy",
     "choose_dt",
     "column_stats",

@@ -30,6 +30,7 @@ step across at 1e-12), and check_accuracy's result says so.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -40,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..options import SOLVERS
+from ..options import RK4, ClosedLoop, Dopri5, FLAT, flat_keywords, from_flat
 from .. import controller, kernel, plant, sim
 from ..integrate import rk4_step
 from ..params import Params, field_names
@@ -397,14 +398,14 @@ class _Unravel:
 
 
 def _table_check(table, idx, sub64, ref_states, *, dt, n_steps, metrics, blowup, t_final, model, law, reference, basis,
-                 disturbance):
+                 disturbance, psi_star=0.0):
     """Table rows idx against the metrics of the tight solution (float64) on the same grid."""
     from jax.flatten_util import ravel_pytree
 
     from .metrics import resolve
 
     metric_objs = resolve(metrics)
-    setup = sim.make_setup(reference, basis, disturbance=disturbance)
+    setup = sim.make_setup(reference, basis, psi_star, disturbance=disturbance)
     p0 = jax.tree.map(lambda a: a[0], sub64)
     y0 = sim.initial_state(p0, setup.basis, law, model=model, setup=setup)
     _, unravel = ravel_pytree(y0)
@@ -440,40 +441,54 @@ def _table_check(table, idx, sub64, ref_states, *, dt, n_steps, metrics, blowup,
     }
 
 
+@dataclasses.dataclass(frozen=True)
+class TightSolve:
+    """check_accuracy's reference: method "scipy" (DOP853) or "diffrax" (Dopri8), in float64 at
+    rtol / atol."""
+
+    method: str = "scipy"
+    rtol: float = 1e-12
+    atol: float = 1e-12
+
+    def __post_init__(self):
+        sim.check_choice("method", self.method, ("scipy", "diffrax"))
+        for k in ("rtol", "atol"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ValueError(f"TightSolve.{k} must be a finite number > 0, got {v!r}")
+
+
+# the flat names check_accuracy takes: the loop's fields and the solver's (as simulate_batch's)
+_FLAT = tuple(k for k, part in FLAT.items() if part in ("loop", "solver"))
+
+
+@flat_keywords(_FLAT)
 def check_accuracy(
     params_batch: Params,
-    dt: float,
+    dt: float = None,
     *,
+    loop: ClosedLoop = None,
+    solver=None,
     t_final: float = 20.0,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis=None,
     subsample: int = 16,
     seed: int = 0,
-    compensated: bool = False,
     dtype=None,
-    solver: str = "scipy",
-    rtol: float = 1e-12,
-    atol: float = 1e-12,
-    integrator: str = "rk4",
-    integrator_rtol: float = 1e-6,
-    integrator_atol=None,
-    max_steps: int = 100_000,
-    disturbance="auto",
+    tight: TightSolve = None,
     table=None,
     metrics="default",
     blowup: float = 1e6,
+    **flat,
 ) -> dict:
     """Max position error [m] of the run's integrator along the run, on a subsample, against a
     tight solve.
 
-    integrator "rk4": RK4 at dt; "dopri5": the shared-step solver of simulate_batch at
-    integrator_rtol / integrator_atol (default = rtol of the run), sampled on the grid dt.
-    It runs in `dtype` (default: JAX's default float, i.e. the dtype a batch would run in) with
-    `compensated` as given; the reference (solver 'scipy': DOP853, or 'diffrax': Dopri8) in
-    float64 at rtol/atol. Errors are measured at every grid point (every RK4 step). disturbance:
-    "auto" (the batch's gusts and delay; noise off, see the module notes) or None. Returns a
+    loop, solver: the run's quavjax.ClosedLoop and solver, as simulate_batch takes them (or their
+    fields by name: model=..., integrator="dopri5", rtol=...; dt may also come second): RK4 at
+    dt (compensated as set), or the shared-step Dopri5 at its rtol / atol, sampled on the grid dt.
+    It runs in `dtype` (default: JAX's default float, i.e. the dtype a batch would run in); the
+    reference is ``tight`` (default TightSolve(): SciPy's DOP853 at 1e-12 in float64). Errors
+    are measured at every grid point (every RK4 step). The loop's disturbance: "auto" (the
+    batch's gusts and delay; noise off, see the module notes) or None. Returns a
     JSON-able dict: max_pos_error, worst_index (batch index), t_at_max, per-sample maxima,
     indices, settings. Only samples whose reference stays finite and below ``blowup`` are
     compared (``n_compared``); the others (a diverging loop has no position error to speak of)
@@ -487,10 +502,23 @@ def check_accuracy(
     in the table disagrees with a reference that stayed finite and below blowup). ``metrics``:
     the run's metric set, ``blowup`` its divergence threshold (as simulate_batch's arguments).
     """
+    if isinstance(solver, str):
+        raise ValueError(f"check_accuracy: solver= is the run's solver object (quavjax.RK4 / Dopri5); the reference "
+                         f"solve is tight=TightSolve(method={solver!r}, rtol=..., atol=...)")
+    if "integrator" not in flat and solver is None and ({"rtol", "atol"} & set(flat)):
+        raise ValueError("check_accuracy: rtol / atol are the tolerances of a dopri5 run (integrator=\"dopri5\"); "
+                         "the reference solve's are tight=TightSolve(rtol=..., atol=...)")
+    if dt is not None:
+        flat["dt"] = dt
+    loop, solver, _, _ = from_flat("check_accuracy", flat, loop=loop, solver=solver, allowed=_FLAT)
+    tight = TightSolve() if tight is None else tight
+    if not isinstance(tight, TightSolve):
+        raise ValueError(f"tight must be a quavjax.mc.TightSolve, got {type(tight).__name__}")
+    model, law, reference, basis, disturbance = loop.model, loop.law, loop.reference, loop.basis, loop.disturbance
+    dt, integrator = solver.dt, solver.name
+    compensated = isinstance(solver, RK4) and solver.compensated
     _check_common(None, t_final, model, law)
     n_steps = sim.steps_for(t_final, dt)
-    sim.check_choice("solver", solver, ("scipy", "diffrax"))
-    sim.check_choice("integrator", integrator, tuple(SOLVERS))
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     idx = pick_subsample(params_batch, subsample, seed)
     host = _host(params_batch)
@@ -499,10 +527,10 @@ def check_accuracy(
     kw = dict(t_final=t_final, model=model, law=law, reference=reference, basis=basis, disturbance=dist)
     steps = None
     with jax.enable_x64(dtype == jnp.float64):
-        if integrator == "dopri5":
-            i_atol = integrator_rtol if integrator_atol is None else integrator_atol
-            rk4, n_acc, n_rej = _positions_adaptive(_take(host, idx, dtype), dt=dt, rtol=integrator_rtol, atol=i_atol,
-                                                    max_steps=max_steps, **kw)
+        if isinstance(solver, Dopri5):
+            i_rtol, i_atol = solver.tolerances
+            rk4, n_acc, n_rej = _positions_adaptive(_take(host, idx, dtype), dt=dt, rtol=i_rtol, atol=i_atol,
+                                                    max_steps=solver.max_steps, **kw)
             steps = {"accepted": n_acc, "rejected": n_rej}
         else:
             rk4 = _positions(_take(host, idx, dtype), dt=dt, save_every=1, compensated=compensated, **kw)
@@ -510,12 +538,12 @@ def check_accuracy(
     t_eval[-1] = min(t_eval[-1], t_final)
     with jax.enable_x64(True):
         sub64 = _take(host, idx, jnp.float64)
-        ref_fn = _scipy_reference if solver == "scipy" else _diffrax_reference
-        ref_states = ref_fn(sub64, t_eval, rtol=rtol, atol=atol, **kw)
+        ref_fn = _scipy_reference if tight.method == "scipy" else _diffrax_reference
+        ref_states = ref_fn(sub64, t_eval, rtol=tight.rtol, atol=tight.atol, **kw)
         table_check = None
         if table is not None:
             table_check = _table_check(table, idx, sub64, ref_states, dt=float(dt), n_steps=n_steps, metrics=metrics,
-                                       blowup=blowup, **kw)
+                                       blowup=blowup, psi_star=loop.psi_star, **kw)
     ref = ref_states[:, :, :3]
     err = np.linalg.norm(rk4 - ref, axis=-1)  # (k, T) Euclidean position error
     # comparable: the reference stayed finite and below blowup (a diverging loop has no error to measure)
@@ -537,8 +565,9 @@ def check_accuracy(
         "t_final": float(t_final),
         "dtype": str(dtype),
         "compensated": bool(compensated),
-        "reference_solver": ("scipy DOP853" if solver == "scipy" else "diffrax Dopri8") + f" rtol={rtol:g} atol={atol:g} (float64)",
-        "integrator": integrator if integrator == "rk4" else f"dopri5 shared step, rtol={integrator_rtol:g} atol={(integrator_rtol if integrator_atol is None else integrator_atol):g}",
+        "reference_solver": ("scipy DOP853" if tight.method == "scipy" else "diffrax Dopri8")
+        + f" rtol={tight.rtol:g} atol={tight.atol:g} (float64)",
+        "integrator": integrator if integrator == "rk4" else "dopri5 shared step, rtol={:g} atol={:g}".format(*solver.tolerances),
         "steps": steps,
         "grid": "every RK4 step" if integrator == "rk4" else f"the metric grid dt = {float(dt):g} s (dense output)",
         "disturbance": repr(dist) + (" (sensor noise off for the check)" if noise_off else ""),
