@@ -58,8 +58,10 @@ def _max_abs(tree) -> jnp.ndarray:
     return functools.reduce(jnp.maximum, leaves)
 
 
-def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compensated):
-    """The scan body of one sample: (carry) -> (carry, (sig_k, k)) and the final-state update."""
+def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compensated, freeze=True):
+    """The scan body of one sample: (carry) -> (carry, (sig_k, k)) and the final-state update.
+    blowup None: no divergence threshold (finiteness only); freeze=False: a failed sample's state
+    is not held at its last good value (for a caller that reads no metric after the failure)."""
     ctx = Ctx(p, ex, dt, n_steps)
     dtype = jnp.result_type(p.kappa1)
     # disturbances: per-run constants here, one frame of values per step (disturbance.advance)
@@ -95,14 +97,20 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
         else:
             y_new, comp_new = jax.tree.map(jnp.add, y, dy), comp
         y_ok = _all_finite(y_new)
-        small = _max_abs(y_new) <= blowup
-        code = jnp.where(~sig_ok | ~y_ok, STATUS_NONFINITE, jnp.where(small, STATUS_OK, STATUS_DIVERGED))
+        if blowup is None:  # no divergence threshold (simulate): the finiteness checks only
+            code = jnp.where(~sig_ok | ~y_ok, STATUS_NONFINITE, STATUS_OK)
+        else:
+            small = _max_abs(y_new) <= blowup
+            code = jnp.where(~sig_ok | ~y_ok, STATUS_NONFINITE, jnp.where(small, STATUS_OK, STATUS_DIVERGED))
         fail_now = active & (code != STATUS_OK)
         status = jnp.where(fail_now, code, status).astype(jnp.int32)
         fstep = jnp.where(fail_now, jnp.where(sig_ok, k + 1, k), fstep).astype(jnp.int32)
-        keep = status == STATUS_OK
-        y = _tree_where(keep, y_new, y)
-        comp = _tree_where(keep, comp_new, comp)
+        if freeze:
+            keep = status == STATUS_OK
+            y = _tree_where(keep, y_new, y)
+            comp = _tree_where(keep, comp_new, comp)
+        else:
+            y, comp = y_new, comp_new
         return (k + 1, y, comp, mc, status, fstep, dc), sig
 
     def final(carry):
@@ -127,14 +135,14 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
 
 
 def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compensated, unroll, every=None,
-                record=None, checkpoint=False):
+                record=None, checkpoint=False, freeze=True):
     """One sample's metrics, status and fail step; with ``every``, also record(sig, y) of the
     states 0, every, 2 every, ..., n_steps (the same steps: an outer scan of inner scans whose
     body is the table pass's scan body). checkpoint: wrap the step in jax.checkpoint (the
     gradients of the analyses' objective: memory O(n_steps x state))."""
     init, body, final, ctx = _make_body(
         p, ex, setup, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
-        blowup=blowup, compensated=compensated,
+        blowup=blowup, compensated=compensated, freeze=freeze,
     )
 
     def step(carry, _):
@@ -181,7 +189,7 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
     return out, recs
 
 
-_SIMULATE_FLAT = field_names(ClosedLoop) + ("dt", "compensated")  # the fields simulate takes by name
+_SIMULATE_FLAT = field_names(ClosedLoop) + field_names(RK4)  # the fields simulate takes by name
 
 
 class Trajectory(NamedTuple):
@@ -208,18 +216,20 @@ class Trajectory(NamedTuple):
     fail_step: Any = None  # () int32: the step whose state failed, -1 if none
 
 
-@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "save_every", "model", "law", "compensated"))
-def _simulate(params, setup, *, dt, n_steps, save_every, model, law, compensated):
-    inf = jnp.asarray(jnp.inf, jnp.result_type(params.kappa1))
+@functools.partial(jax.jit, static_argnames=("dt", "n_steps", "save_every", "model", "law", "compensated", "unroll"))
+def _simulate(params, setup, *, dt, n_steps, save_every, model, law, compensated, unroll=1):
+    dtype = jnp.result_type(params.kappa1)
     # the loop records the states only; their signals are evaluated after it, all at once (in the
     # loop they would cost a serial evaluation per record: twice the run's time on one sample)
-    out, ys = _one_sample(params, None, setup, inf, dt=dt, n_steps=n_steps, model=model, law=law, metrics=(),
-                          compensated=compensated, unroll=1, every=save_every, record=lambda sig, y: y)
+    out, ys = _one_sample(params, None, setup, None, dt=dt, n_steps=n_steps, model=model, law=law, metrics=(),
+                          compensated=compensated, unroll=unroll, every=save_every, record=lambda sig, y: y,
+                          freeze=False)
     n_rec = n_steps // save_every + 1
     steps = jnp.arange(n_rec) * save_every
-    t = steps.astype(inf.dtype) * dt  # the times the kernel evaluates the states at (k dt)
+    t = steps.astype(dtype) * dt  # the times the kernel evaluates the states at (k dt)
     sig = jax.vmap(lambda ti, yi: sim.signals_and_rate(ti, yi, params, setup, model=model, law=law)[0])(t, ys)
-    # a failed run's state is frozen at its last good value: its records from the failed step on are NaN
+    # a failed run's records from the failed step on are NaN (its state is not frozen here: no
+    # metric reads it, and holding it cost a select per step)
     bad = (out["status"] != STATUS_OK) & (steps >= out["fail_step"])
 
     def mask(a):
@@ -251,7 +261,7 @@ def simulate(
     """One closed-loop run by fixed-step RK4; returns the trace every `save_every` steps.
 
     loop: a ``quavjax.ClosedLoop`` (model, law, reference, basis, psi_star, disturbance; default
-    the paper's); solver: ``quavjax.RK4(dt, compensated)`` (default dt = 1e-3). Their fields may
+    the paper's); solver: ``quavjax.RK4(dt, compensated, unroll)`` (default dt = 1e-3). Their fields may
     also be given by name (``dt=``, ``model=`` ...), as earlier versions took them, not both.
     reference: None (the paper's helix), a dict such as {"kind": "hover", "point": [1, -1, 2]}
     (kinds: helix, hover, step, figure8; see quavjax.reference), or any callable
@@ -282,5 +292,5 @@ def simulate(
                                         model=loop.model, law=loop.law, reference=loop.reference, basis=loop.basis,
                                         psi_star=loop.psi_star, disturbance=loop.disturbance)
     return _simulate(params.as_arrays(), setup, dt=float(solver.dt), n_steps=n_steps, save_every=save_every,
-                     model=loop.model, law=loop.law, compensated=solver.compensated)
+                     model=loop.model, law=loop.law, compensated=solver.compensated, unroll=solver.unroll)
 

@@ -67,6 +67,25 @@ def test_simulate_flags_a_failed_run_as_the_table_does():
     assert np.all(np.isnan(np.asarray(tr.p)[steps >= fs])) and np.all(np.isnan(np.asarray(tr.L2)[steps >= fs]))
 
 
+@pytest.mark.parametrize("model", ["intermediary", "full"])
+def test_the_scan_unroll_changes_no_bit(model):
+    """RK4(unroll=k) is a speed setting: simulate and simulate_batch give the same bits at any k."""
+    import quavjax as q
+
+    b = _batch()
+    base = kernel.simulate(_row(b, 2), q.ClosedLoop(model=model), q.RK4(dt=DT), t_final=T, save_every=5)
+    res1 = mc.simulate_batch(b, q.ClosedLoop(model=model), q.RK4(dt=DT), t_final=T, progress=False, devices=1,
+                             block_size=8)
+    for k in (2, 4):
+        tr = kernel.simulate(_row(b, 2), q.ClosedLoop(model=model), q.RK4(dt=DT, unroll=k), t_final=T, save_every=5)
+        for x, y in zip(jax.tree.leaves(base), jax.tree.leaves(tr)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        res = mc.simulate_batch(b, q.ClosedLoop(model=model), q.RK4(dt=DT, unroll=k), t_final=T, progress=False,
+                                devices=1, block_size=8)
+        for c in res1.metric_names + ["status", "fail_step"]:
+            np.testing.assert_array_equal(res1.table[c], res.table[c], err_msg=c)
+
+
 def test_objective_is_the_tables_columns():
     """The objective (one Metric of the kernel) and the table's metrics of the same names: the
     same loop, so they agree to the rounding of differently fused reductions."""
