@@ -6,7 +6,7 @@ controller's request U (3.14):
 
 1. Commands (5.3) = (4.1): eta_re = [phi_re, theta_re, yaw] and u_cmd = m ||U|| (3.3), shaped
    exactly as the ideal_attitude model shapes them (uz_min floor, tilt_max clip, thrust_max):
-   the same steps as ``plant.IdealAttitude.realise`` (tested equal), so the two models stay in step.
+   one function, ``plant.shape_command``, for both models, so the two stay in step.
 2. eta_re's derivatives [choice]: a second-order command filter per angle,
        d2 eta_c/dt2 = omega_n^2 (eta_re - eta_c) - 2 zeta omega_n d eta_c/dt,
    whose states give eta_c, d eta_c/dt and d2 eta_c/dt2 exactly (command-filtered
@@ -345,18 +345,6 @@ def rotor_command(u, tau, params):
     return jnp.clip(w1 + _fit(w1, d_y, w_lim - w1, finite) * d_y, 0.0, w_max)  # the clip: rounding only
 
 
-def commands(U, params):
-    """(eta_re (3,), u_cmd ()): the attitude (5.3) = (4.1) and thrust (3.3) realising U,
-    with the ideal_attitude model's shaping (uz_min, tilt_max, thrust_max)."""
-    uz = jnp.maximum(U[2], params.uz_min)  # the same steps as plant.IdealAttitude.realise
-    U = jnp.stack([U[0], U[1], uz])  # (tested equal), without its scatter, slow under vmap
-    att = plant.attitude_from_U(U, params.yaw)
-    u_cmd = jnp.minimum(plant.thrust(U, params.m), params.thrust_max)
-    lim = params.tilt_max
-    eta_re = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])
-    return eta_re, u_cmd
-
-
 def attitude_control(eta, omega, psi_a, ref, params, basis: rbf.Basis):
     """(tau (3,), d psi_a/dt, S_a) of (5.5)-(5.8) from the (measured) attitude and rates.
     ref = (eta_c, d eta_c/dt, d2 eta_c/dt2)."""
@@ -394,14 +382,14 @@ def init_state(U_of, params) -> FullState:
     """
     U0 = U_of(0.0)
     s0 = jnp.zeros((), U0.dtype)
-    eta_re, deta_re = jax.jvp(lambda s: commands(U_of(s), params)[0], (s0,), (jnp.ones_like(s0),))
+    eta_re, deta_re = jax.jvp(lambda s: plant.shape_command(U_of(s), params)[0], (s0,), (jnp.ones_like(s0),))
     # U(0) = 0 (a start on the reference: (3.14) has no gravity feed-forward) gives no thrust
     # direction, and (5.3) a level attitude with an undefined rate: start that at rest. A
     # non-finite rate is float32 overflowing in the derivative of (5.3)'s arctan at a floored
     # U_z = 0 (uz_min = 0 with U_z(0) < 0: the paper's case), where theta_re = +-pi/2 is constant
     # (rate 0) as long as U_z stays below the floor
     deta_re = jnp.where((plant.thrust(U0, 1.0) > _U_MIN) & jnp.isfinite(deta_re), deta_re, 0.0)
-    u_cmd = commands(U0, params)[1]
+    u_cmd = plant.shape_command(U0, params)[1]
     eta0 = eta_re - (2.0 * params.cmd_zeta / params.cmd_omega) * deta_re
     omega0 = body_rates(eta0, deta_re)
     w0 = rotor_command(u_cmd, jnp.zeros(3, U0.dtype), params)
@@ -416,7 +404,7 @@ def realise(U, xs: FullState, params, *, eta_meas=None, omega_meas=None, basis=N
     basis = attitude_basis() if basis is None else basis
     eta_m = euler_near(xs.eta if eta_meas is None else eta_meas, xs.cmd)
     om_m = xs.omega if omega_meas is None else omega_meas
-    eta_re, u_cmd = commands(U, params)
+    eta_re, u_cmd = plant.shape_command(U, params)
     wn, zeta = params.cmd_omega, params.cmd_zeta
     cmd_acc = wn * wn * (eta_re - xs.cmd) - 2.0 * zeta * wn * xs.cmd_rate  # command filter
     tau_cmd, dpsi_a, S_a = attitude_control(eta_m, om_m, xs.psi_a, (xs.cmd, xs.cmd_rate, cmd_acc), params, basis)

@@ -89,13 +89,21 @@ class IdealAttitude:
     attitude_states: ClassVar[bool] = False
 
     def realise(self, U, plant_x, params, att_noise=None):
-        U = U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
-        att = attitude_from_U(U, params.yaw)
-        up = thrust(U, params.m)
-        up = jnp.minimum(up, params.thrust_max)
-        lim = params.tilt_max
-        att = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])
+        att, up = shape_command(U, params)
         return body_z(att) * up / params.m, up, att, plant_x
+
+
+def shape_command(U, params):
+    """(attitude (3,), thrust ()): (4.1) = (5.3) and u_p = m ||U|| (3.3) realising U, with the
+    ideal_attitude model's optional shaping (floor uz_min on U_z, limits tilt_max, thrust_max);
+    the full model's attitude and thrust commands too (full.realise, full.init_state)."""
+    U = U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
+    att = attitude_from_U(U, params.yaw)
+    up = thrust(U, params.m)
+    up = jnp.minimum(up, params.thrust_max)
+    lim = params.tilt_max
+    att = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])
+    return att, up
 
 
 def accel(v: jnp.ndarray, a_in: jnp.ndarray, params) -> jnp.ndarray:

@@ -75,17 +75,30 @@ def test_rotor_saturation():
                                    rtol=1e-13)
 
 
-def test_commands_equal_ideal_attitude_shaping():
+def test_command_shaping():
+    """plant.shape_command (the ideal_attitude model's realisation and the full model's commands):
+    unshaped, the attitude and thrust realise U exactly when U_z > 0; shaped, every limit holds
+    and a demand inside the limits is left alone."""
     with jax.enable_x64(True):
         rng = np.random.default_rng(1)
-        for lims in [{}, dict(uz_min=np.asarray(1.0), tilt_max=np.asarray(0.5), thrust_max=np.asarray(8.0))]:
-            p = q.paper_params().replace(**lims)
-            for _ in range(20):
-                U = jnp.asarray(rng.normal(0, 10, 3))
-                _, up, att, _ = plant.IdealAttitude().realise(U, (), p)
-                eta, uc = full.commands(U, p)
-                np.testing.assert_array_equal(np.asarray(eta), np.asarray(att))
-                np.testing.assert_array_equal(float(uc), float(up))
+        p0 = q.paper_params()
+        p1 = p0.replace(uz_min=np.asarray(1.0), tilt_max=np.asarray(0.5), thrust_max=np.asarray(8.0))
+        for _ in range(20):
+            U = jnp.asarray(rng.normal(0, 10, 3))
+            att, up = plant.shape_command(U, p0)
+            if U[2] > 0:
+                np.testing.assert_allclose(np.asarray(plant.body_z(att) * up / p0.m), np.asarray(U),
+                                           rtol=1e-12, atol=1e-12)
+            a_in, up_r, att_r, _ = plant.IdealAttitude().realise(U, (), p0)
+            np.testing.assert_array_equal(np.asarray(att_r), np.asarray(att))
+            np.testing.assert_array_equal(np.asarray(a_in), np.asarray(plant.body_z(att) * up / p0.m))
+            att, up = plant.shape_command(U, p1)
+            assert float(up) <= 8.0 and np.all(np.abs(np.asarray(att[:2])) <= 0.5)
+            Uf = U.at[2].set(jnp.maximum(U[2], 1.0))
+            np.testing.assert_allclose(float(up), min(float(p1.m * jnp.linalg.norm(Uf)), 8.0), rtol=1e-12)
+        U = jnp.array([0.1, -0.2, 5.0])  # inside every limit: as unshaped
+        for a, b in zip(plant.shape_command(U, p1), plant.shape_command(U, p0)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_euler_rate_maps_are_inverse():
