@@ -58,6 +58,18 @@ def _max_abs(tree) -> jnp.ndarray:
     return functools.reduce(jnp.maximum, leaves)
 
 
+def finalize(metrics, mc, ctx) -> dict:
+    """One sample's metric columns from its carries (each column name once; status and
+    fail_step are the loop's own)."""
+    out = {}
+    for m, c in zip(metrics, mc):
+        for key, val in m.finalize(c, ctx).items():
+            if key in out or key in ("status", "fail_step"):
+                raise ValueError(f"metrics: output column {key!r} is produced twice")
+            out[key] = jnp.asarray(val)
+    return out
+
+
 def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compensated, freeze=True):
     """The scan body of one sample: (carry) -> (carry, (sig_k, k)) and the final-state update.
     blowup None: no divergence threshold (finiteness only); freeze=False: a failed sample's state
@@ -175,12 +187,7 @@ def _one_sample(p, ex, setup, blowup, *, dt, n_steps, model, law, metrics, compe
             carry, recs = jax.lax.scan(outer, init(), None, length=n_steps // every)
     carry, sig = final(carry)
     _, y, _, mc, status, fstep, _ = carry
-    out = {}
-    for m, c in zip(metrics, mc):
-        for key, val in m.finalize(c, ctx).items():
-            if key in out or key in ("status", "fail_step"):
-                raise ValueError(f"metrics: output column {key!r} is produced twice")
-            out[key] = jnp.asarray(val)
+    out = finalize(metrics, mc, ctx)
     out["status"] = status
     out["fail_step"] = fstep
     if every is None:

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from .. import sim
 from ..integrate import dense_eval, dopri5_step
-from ..kernel import Ctx
+from ..kernel import Ctx, finalize
 from .status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK, STATUS_UNFINISHED
 
 SAFETY, FAC_MIN, FAC_MAX = 0.9, 0.2, 10.0  # step controller (Hairer's dopri5 defaults)
@@ -179,14 +179,7 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
     status = jnp.where(unfinished, STATUS_UNFINISHED, status).astype(jnp.int32)
     fstep = jnp.where(unfinished, j, fstep).astype(jnp.int32)
 
-    def fin(mc_, p, ex):
-        c = Ctx(p, ex, dt, n_steps)
-        out = {}
-        for m, ci in zip(metrics, mc_):
-            out.update({k: jnp.asarray(v) for k, v in m.finalize(ci, c).items()})
-        return out
-
-    out = jax.vmap(fin)(mc, params, extras)
+    out = jax.vmap(lambda mc_, p, ex: finalize(metrics, mc_, Ctx(p, ex, dt, n_steps)))(mc, params, extras)
     out["status"] = status
     out["fail_step"] = fstep
     out["n_accepted"] = jnp.broadcast_to(n_acc, (B,))
