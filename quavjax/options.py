@@ -50,8 +50,10 @@ def _positive(name, val, *, integer=False, nullable=False):
 class ClosedLoop:
     """The closed loop being solved (its numbers are the Params).
 
-    model: "intermediary" (the paper's point mass), "ideal_attitude" or "full" (quavjax.full).
-    law: "scalar" (the paper's psi-hat law) or "matrix" (the full NN weight matrix).
+    model: "intermediary" (the paper's point mass), "ideal_attitude" or "full" (quavjax.full),
+      or the plant object itself (plant.Intermediary(), plant.IdealAttitude(), full.Full()).
+    law: "scalar" (the paper's psi-hat law) or "matrix" (the full NN weight matrix), or the law
+      object (controller.ScalarLaw(), controller.MatrixLaw()). The loop holds the name.
     reference: None (the paper's helix), a dict such as {"kind": "hover", "point": [1, -1, 2]}
       (kinds: helix, hover, step, figure8; quavjax.reference), or a callable
       ``reference(t) -> (p_r, dp_r, ddp_r)``.
@@ -69,6 +71,18 @@ class ClosedLoop:
     disturbance: Any = "auto"
 
     def __post_init__(self):
+        # a plant or law object of the registries stands for its name (the compiled programs'
+        # static key): ClosedLoop(model=IdealAttitude(), law=ScalarLaw()) is the named loop
+        from .sim import PLANTS
+
+        for field, registry in (("model", PLANTS), ("law", controller.LAWS)):
+            v = getattr(self, field)
+            if not isinstance(v, str) and hasattr(v, "name"):
+                known = registry.get(v.name)
+                if known is None or type(v) is not type(known):
+                    raise ValueError(f"{field}: {type(v).__name__} is not one of quavjax's {field}s "
+                                     f"({', '.join(type(o).__name__ for o in registry.values())})")
+                object.__setattr__(self, field, v.name)
         check_choice("model", self.model, tuple(plant.MODELS))
         check_choice("law", self.law, controller.LAWS)
 

@@ -72,6 +72,12 @@ def test_check_accuracy_takes_the_runs_objects():
         TightSolve(method="radau")
     with pytest.raises(TypeError, match="unexpected keyword argument 'integrator_rtol'"):
         accuracy.check_accuracy(pb, 0.05, integrator_rtol=1e-6, **kw)
+    # choose_dt takes the loop the same way
+    a = accuracy.choose_dt(pb, 1e-3, t_final=0.5, subsample=3, model="ideal_attitude")
+    b = accuracy.choose_dt(pb, 1e-3, t_final=0.5, subsample=3, loop=q.ClosedLoop(model="ideal_attitude"))
+    assert a == b
+    with pytest.raises(ValueError, match="model set both"):
+        accuracy.choose_dt(pb, 1e-3, t_final=0.5, loop=q.ClosedLoop(), model="full")
 
 
 def test_pick_subsample_and_validation():

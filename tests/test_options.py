@@ -196,6 +196,19 @@ def test_plants_and_laws_are_objects_named_by_one_registry_each():
                                      law=controller.LAWS[law])
             for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
                 assert _eq(x, z), (model, law)
+    # a ClosedLoop takes the objects too, and holds their names (the compiled programs' key)
+    for model, pl in sim.PLANTS.items():
+        for law, lw in controller.LAWS.items():
+            loop = q.ClosedLoop(model=pl, law=lw)
+            assert (loop.model, loop.law) == (model, law)
+
+    class MyPlant(plant.IdealAttitude):  # not a registered plant: refused, not taken by its name
+        pass
+
+    with pytest.raises(ValueError, match="MyPlant is not one of quavjax's models"):
+        q.ClosedLoop(model=MyPlant())
+    with pytest.raises(ValueError, match="is not one of quavjax's laws"):
+        q.ClosedLoop(law=plant.Intermediary())
 
 
 def test_the_largest_analyses_group_their_own_options_in_objects():

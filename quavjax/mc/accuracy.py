@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..options import RK4, ClosedLoop, Dopri5, FLAT, flat_keywords, from_flat
+from ..options import RK4, ClosedLoop, Dopri5, FLAT, field_names as option_fields, flat_keywords, from_flat
 from .. import controller, kernel, plant, sim
 from ..integrate import rk4_step
 from ..params import Params, field_names
@@ -183,32 +183,34 @@ def _doubling_error(sub, setup, n, t_final, *, model, law) -> float:
     return float(np.max(d)) * 16.0 / 15.0
 
 
+@flat_keywords(option_fields(ClosedLoop))
 def choose_dt(
     params_batch: Params,
     tol: float,
     *,
+    loop: ClosedLoop = None,
     t_final: float = 20.0,
-    model: str = "intermediary",
-    law: str = "scalar",
-    reference=None,
-    basis=None,
     subsample: int = 16,
     seed: int = 0,
     safety: float = 0.5,
     max_steps: int = 10_000_000,
     return_info: bool = False,
-    disturbance="auto",
+    **flat,
 ):
     """The largest RK4 step dt = t_final / n whose estimated max position error along the run
     is <= tol [m], by step doubling on a subsample (see the module docstring).
 
+    loop: the quavjax.ClosedLoop to be run (or its fields by name: model=..., reference=...). Its
     disturbance: "auto" (the batch's gusts and measurement delay are in the estimate; sensor
-    noise is left out, as in check_accuracy) or None (the undisturbed loop).
+    noise is left out, as in check_accuracy) or None (the undisturbed loop). max_steps: the
+    most RK4 steps a candidate may take.
 
     The estimate is of the truncation error, computed in float64; in float32 roundoff adds to it
     (check with `check_accuracy`, or run with compensated=True). Returns dt (float), or a
     DtChoice with the estimate and history when return_info=True.
     """
+    loop, _, _, _ = from_flat("choose_dt", flat, loop=loop, allowed=option_fields(ClosedLoop))
+    model, law, reference, basis, disturbance = loop.model, loop.law, loop.reference, loop.basis, loop.disturbance
     _check_common(tol, t_final, model, law)
     if not (0 < safety <= 1):
         raise ValueError(f"safety must be in (0, 1], got {safety!r}")
