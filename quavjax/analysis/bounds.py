@@ -290,7 +290,7 @@ class BoundMetric:
         pos = k >= 1  # the envelope equals L2(0) at t = 0: only t > 0 counts
         decay = jnp.exp(-a * t)
         grow = jnp.where(pos, theory.envelope_gain(t, a), 1.0)  # (1 - e^{-at})/a
-        env = decay * c.L2_0 + ex.c_env * grow  # (3.27)
+        env = theory.envelope(t, c.L2_0, a, ex.c_env)  # (3.27)
         ratio = jnp.where(pos, L2 / env, -jnp.inf)
         need = jnp.where(pos, (L2 - decay * c.L2_0) / grow, -jnp.inf)
         s_env = (jnp.abs(L2) + decay * c.L2_0) / grow
