@@ -64,8 +64,9 @@ def test_check_accuracy_takes_the_runs_objects():
     assert "rtol=1e-06" in coarse["reference_solver"]
     with pytest.raises(ValueError, match="tight=TightSolve"):
         accuracy.check_accuracy(pb, 0.05, solver="scipy", **kw)
-    with pytest.raises(ValueError, match="tolerances of a dopri5 run"):
-        accuracy.check_accuracy(pb, 0.05, rtol=1e-10, **kw)
+    for extra in ({}, {"integrator": "rk4"}):
+        with pytest.raises(ValueError, match="tolerances of a dopri5 run"):
+            accuracy.check_accuracy(pb, 0.05, rtol=1e-10, **extra, **kw)
     with pytest.raises(ValueError, match="dt set both"):
         accuracy.check_accuracy(pb, 0.05, solver=q.RK4(dt=0.01), **kw)
     with pytest.raises(ValueError, match="method"):

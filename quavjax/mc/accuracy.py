@@ -507,12 +507,12 @@ def check_accuracy(
     if isinstance(solver, str):
         raise ValueError(f"check_accuracy: solver= is the run's solver object (quavjax.RK4 / Dopri5); the reference "
                          f"solve is tight=TightSolve(method={solver!r}, rtol=..., atol=...)")
-    if "integrator" not in flat and solver is None and ({"rtol", "atol"} & set(flat)):
-        raise ValueError("check_accuracy: rtol / atol are the tolerances of a dopri5 run (integrator=\"dopri5\"); "
-                         "the reference solve's are tight=TightSolve(rtol=..., atol=...)")
     if dt is not None:
         flat["dt"] = dt
     loop, solver, _, _ = from_flat("check_accuracy", flat, loop=loop, solver=solver, allowed=_FLAT)
+    if {"rtol", "atol"} & set(flat) and not isinstance(solver, Dopri5):  # not ignored, as they would be
+        raise ValueError("check_accuracy: rtol / atol are the tolerances of a dopri5 run (integrator=\"dopri5\"); "
+                         "the reference solve's are tight=TightSolve(rtol=..., atol=...)")
     tight = TightSolve() if tight is None else tight
     if not isinstance(tight, TightSolve):
         raise ValueError(f"tight must be a quavjax.mc.TightSolve, got {type(tight).__name__}")
@@ -569,7 +569,8 @@ def check_accuracy(
         "compensated": bool(compensated),
         "reference_solver": ("scipy DOP853" if tight.method == "scipy" else "diffrax Dopri8")
         + f" rtol={tight.rtol:g} atol={tight.atol:g} (float64)",
-        "integrator": integrator if integrator == "rk4" else "dopri5 shared step, rtol={:g} atol={:g}".format(*solver.tolerances),
+        "integrator": (integrator if integrator == "rk4"
+                       else "dopri5 shared step, rtol={:g} atol={:g}".format(*solver.tolerances)),
         "steps": steps,
         "grid": "every RK4 step" if integrator == "rk4" else f"the metric grid dt = {float(dt):g} s (dense output)",
         "disturbance": repr(dist) + (" (sensor noise off for the check)" if noise_off else ""),
