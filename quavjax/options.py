@@ -31,7 +31,7 @@ from typing import Any, ClassVar, Optional
 
 from . import controller, plant
 from .runner import Runner
-from .sim import check_choice, check_integrator_options, did_you_mean
+from .sim import PLANTS, check_choice, check_integrator_options, did_you_mean
 
 
 def _positive(name, val, *, integer=False, nullable=False):
@@ -73,8 +73,6 @@ class ClosedLoop:
     def __post_init__(self):
         # a plant or law object of the registries stands for its name (the compiled programs'
         # static key): ClosedLoop(model=IdealAttitude(), law=ScalarLaw()) is the named loop
-        from .sim import PLANTS
-
         for field, registry in (("model", PLANTS), ("law", controller.LAWS)):
             v = getattr(self, field)
             if not isinstance(v, str) and hasattr(v, "name"):

@@ -67,8 +67,8 @@ def test_simulate_flags_a_failed_run_as_the_table_does():
     assert np.all(np.isnan(np.asarray(tr.p)[steps >= fs])) and np.all(np.isnan(np.asarray(tr.L2)[steps >= fs]))
 
 
-@pytest.mark.parametrize("model", ["intermediary", "full"])
-def test_the_scan_unroll_changes_no_bit(model):
+@pytest.mark.parametrize("model,unrolls", [("intermediary", (2, 4)), ("full", (3,))])
+def test_the_scan_unroll_changes_no_bit(model, unrolls):
     """RK4(unroll=k) is a speed setting: simulate and simulate_batch give the same bits at any k."""
     import quavjax as q
 
@@ -76,7 +76,7 @@ def test_the_scan_unroll_changes_no_bit(model):
     base = kernel.simulate(_row(b, 2), q.ClosedLoop(model=model), q.RK4(dt=DT), t_final=T, save_every=5)
     res1 = mc.simulate_batch(b, q.ClosedLoop(model=model), q.RK4(dt=DT), t_final=T, progress=False, devices=1,
                              block_size=8)
-    for k in (2, 4):
+    for k in unrolls:  # 3 does not divide the 50 steps: a remainder step too
         tr = kernel.simulate(_row(b, 2), q.ClosedLoop(model=model), q.RK4(dt=DT, unroll=k), t_final=T, save_every=5)
         for x, y in zip(jax.tree.leaves(base), jax.tree.leaves(tr)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
