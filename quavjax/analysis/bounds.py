@@ -483,7 +483,6 @@ class BoundCheckResult:
         return "; ".join(parts) + "."
 
 
-# the ClosedLoop / RK4 fields run_bound_check takes by name (besides loop= and solver=)
 @dataclasses.dataclass(frozen=True)
 class BoundFit:
     """How run_bound_check builds and checks the bound (each field checked when the check starts).
@@ -509,6 +508,7 @@ class BoundFit:
     level: float = 0.95
 
 
+# the ClosedLoop / RK4 fields run_bound_check takes by name (besides loop= and solver=)
 _FLAT = ("model", "law", "reference", "basis", "dt", "compensated")
 
 

@@ -288,9 +288,10 @@ class Sobol:
     """How run_sensitivity samples and estimates (each field checked when the analysis starts).
 
     n: rows in all, split over `replicates` independent scrambled Sobol sets (n / replicates a
-    power of 2 keeps each a net); interval ("auto" | "replicates" | "bootstrap"): "auto" = Student-t over the
-    replicates (jackknife) where replicates >= 2, percentile bootstrap over rows (n_boot
-    resamples) where 1; conf: the intervals' level; per_axis: one factor per vector axis.
+    power of 2 keeps each a net); interval ("auto" | "replicates" | "bootstrap"): "auto" =
+    Student-t over the replicates (jackknife) where replicates >= 2, percentile bootstrap over
+    rows (n_boot resamples) where 1; conf: the intervals' level; per_axis: one factor per
+    vector axis.
     """
 
     n: int = 256
@@ -322,12 +323,9 @@ def run_sensitivity(
     """Sobol indices (first order, total, with intervals) of `metric` over `box`
     (default: K in [0, 1]^3, m in [0.4, 0.6], wind in [-1, 1]^3 m/s^2, v0 in [0, 1]^3), grouped
     per field (per_axis=False) or per factor, plus local elasticities at `base` (the paper's point).
-    n rows in all, split over `replicates` independent scrambled Sobol sets (n / replicates a
-    power of 2 keeps each a net); interval "auto" = Student-t over the replicates (jackknife)
-    where replicates >= 2, percentile bootstrap over rows (n_boot resamples) where 1.
     progress: a line on stderr over the n (k + 2) runs (samples/s, ETA), updated per chunk;
     None (default) when stderr is a terminal, True forced, False off (quavjax.mc.progress).
-    sobol: a Sobol (rows, replicates, intervals; or its fields by name: n=..., replicates=...).
+    sobol: a Sobol (the rows, replicates and intervals, see Sobol; or its fields by name: n=...).
     loop, solver: a quavjax.ClosedLoop and an RK4 (default dt = 0.01; or their fields by name)."""
     sobol = take_group("run_sensitivity", Sobol, sobol, flat)
     n, replicates, interval, n_boot = sobol.n, sobol.replicates, sobol.interval, sobol.n_boot
