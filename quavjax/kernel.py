@@ -49,8 +49,8 @@ def _tree_where(c, a, b):
 
 def _all_finite(tree) -> jnp.ndarray:
     """True if every leaf is finite (one isfinite of a sum: NaN and inf propagate through it)."""
-    leaves = [jnp.sum(x) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
-    return jnp.isfinite(sum(leaves[1:], leaves[0]))
+    leaves = [jnp.ravel(x) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+    return jnp.all(jnp.isfinite(jnp.concatenate(leaves)))
 
 
 def _max_abs(tree) -> jnp.ndarray:

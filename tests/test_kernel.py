@@ -113,3 +113,17 @@ def test_objective_checkpoint_changes_nothing_but_memory():
         np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=1e-4, atol=1e-7)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads[1]))
     assert float(jnp.abs(grads[1].kappa1)) > 0  # the gradient reaches the gains through the loop
+
+
+def test_finiteness_check_is_per_element():
+    """The health check flags a NaN or inf anywhere, and nothing else: large finite values whose
+    sum overflows are finite (a check of the sum would call them non-finite)."""
+    big = jnp.float32(3e38)
+    y = {"a": jnp.array([big, big, 1.0], jnp.float32), "b": jnp.float32(2.0), "n": jnp.int32(7)}
+    assert bool(kernel._all_finite(y))
+    for bad in (jnp.nan, jnp.inf, -jnp.inf):
+        assert not bool(kernel._all_finite({**y, "b": jnp.float32(bad)}))
+        assert not bool(kernel._all_finite({**y, "a": y["a"].at[1].set(bad)}))
+    # under vmap: one flag per sample
+    batch = jnp.array([[1.0, 2.0], [jnp.nan, 0.0], [big, big]], jnp.float32)
+    np.testing.assert_array_equal(jax.vmap(kernel._all_finite)(batch), [True, False, True])
