@@ -10,6 +10,8 @@ median warm wall time and the ratio new / old. Workloads (float32, the import's 
   simulate        quavjax.simulate(paper_params()), 20 s at dt = 1e-4, trace every 100 steps
   simulate_batch  the benchmark workload (benchmarks/workload.py), N = 4096, 5 s at dt = 1e-3,
                   default metrics, one device block loop per core
+  dopri5          the same batch by the shared-step dopri5, 20 s, rtol = 1e-4, metrics on a 0.1 s
+                  grid, default metrics
   objective       analysis.objective.batch_metrics, N = 8192, 5 s at dt = 1e-2
   gradient        jax.grad of the tuning cost of one run, 5 s at dt = 1e-2 (checkpointed)
 """
@@ -39,6 +41,10 @@ if name == "simulate":
 elif name == "simulate_batch":
     pb = params_batch(4096, seed=0)
     run = lambda: qj.simulate_batch(pb, t_final=5.0, dt=1e-3, progress=False).table["rms_e1"]
+elif name == "dopri5":
+    pb = params_batch(4096, seed=0)
+    run = lambda: qj.simulate_batch(pb, t_final=20.0, dt=0.1, integrator="dopri5", rtol=1e-4,
+                                    progress=False).table["rms_e1"]
 elif name == "objective":
     pb = params_batch(8192, seed=0)
     cfg, ctx = ob.SimConfig(t_final=5.0, dt=1e-2), ob.make_context()
@@ -55,7 +61,7 @@ for _ in range(7):
 print(json.dumps({{"quavjax": qj.__file__, "first": first, "warm": min(walls)}}))
 '''
 
-WORKLOADS = ("simulate", "simulate_batch", "objective", "gradient")
+WORKLOADS = ("simulate", "simulate_batch", "dopri5", "objective", "gradient")
 
 
 def time_one(tree: str, name: str) -> dict:

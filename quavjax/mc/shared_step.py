@@ -38,14 +38,16 @@ def _where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c.reshape(c.shape + (1,) * (x.ndim - 1)), x, y), a, b)
 
 
-def _per_sample(fn, tree):
-    """Reduce every leaf over its non-block axes with fn, then across leaves: (B,)."""
-    leaves = [fn(x.reshape(x.shape[0], -1), axis=1) for x in jax.tree.leaves(tree)]
-    return functools.reduce(jnp.maximum, leaves) if fn is jnp.max else sum(leaves[1:], leaves[0])
+def _per_sample_max(tree):
+    """The largest element of each sample over every leaf: (B,)."""
+    leaves = [jnp.max(x.reshape(x.shape[0], -1), axis=1) for x in jax.tree.leaves(tree)]
+    return functools.reduce(jnp.maximum, leaves)
 
 
 def _finite(tree):
-    return jnp.isfinite(_per_sample(jnp.sum, tree))
+    """(B,): every element of the sample finite (a reduction: XLA does not copy it into each consumer)."""
+    leaves = [jnp.isfinite(x.reshape(x.shape[0], -1)) for x in jax.tree.leaves(tree)]
+    return jnp.all(jnp.concatenate(leaves, axis=1), axis=1)
 
 
 def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model, law, metrics, max_steps,
@@ -131,7 +133,7 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
         st = dopri5_step(f, t, y, h, k1)
         live = status == STATUS_OK
         scale = jax.tree.map(lambda a, b: atol + rtol * jnp.maximum(jnp.abs(a), jnp.abs(b)), y, st.y1)
-        err = _per_sample(jnp.max, jax.tree.map(lambda e, s: jnp.abs(e) / s, st.err, scale))
+        err = _per_sample_max(jax.tree.map(lambda e, s: jnp.abs(e) / s, st.err, scale))
         trial_ok = _finite(st.y1) & _finite(st.k7)
         err = jnp.where(trial_ok & jnp.isfinite(err), err, jnp.inf)
         E = jnp.max(jnp.where(live, err, 0.0))
@@ -142,7 +144,7 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
 
         def on_accept(_):
             t1 = jnp.where(last, jnp.asarray(t_final, dtype), t + h)
-            small = _per_sample(jnp.max, jax.tree.map(jnp.abs, st.y1)) <= blowup
+            small = _per_sample_max(jax.tree.map(jnp.abs, st.y1)) <= blowup
             code = jnp.where(~trial_ok, STATUS_NONFINITE,
                              jnp.where(err > 1.0, STATUS_DIVERGED, jnp.where(small, STATUS_OK, STATUS_DIVERGED)))
             fail = live & (code != STATUS_OK)
