@@ -10,6 +10,9 @@ objective with its gradient on two models, and saves every column. ``compare`` p
 tables' and traces' columns that are not bitwise equal (with their largest relative difference
 and whether the NaN pattern is the same) and, for simulate / objective / gradient, the largest
 difference relative to the column's largest value. Used for the one-kernel refactor (issue 11).
+
+``--x64`` (after the file names) runs the same in float64 (jax_enable_x64): a change that moves
+float32 columns by rounding should move the float64 ones by float64 rounding only.
 """
 import os
 import sys
@@ -105,6 +108,9 @@ def compare(base: dict, out: dict) -> int:
 
 
 if __name__ == "__main__":
+    if "--x64" in sys.argv:
+        sys.argv.remove("--x64")
+        jax.config.update("jax_enable_x64", True)
     mode, path = sys.argv[1], sys.argv[2]
     result = run()
     if mode == "save":

@@ -20,13 +20,32 @@ def _axpy(a, x, y):
     return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
 
 
+def stored(t, tree):
+    """tree, written to memory once, on the CPU: a stage rate of an explicit Runge-Kutta step.
+
+    XLA's CPU fusion copies cheap elementwise producers into every fusion that reads them, so
+    the stage states y + c dt k, and a rate that is cheap in them (the Pade sensor's, the
+    position's), were recomputed through every earlier stage, in every fusion and every column
+    reading them (benchmarks/fusion_cost.py: the paper's loop with one metric, 1,357 -> 823
+    width-weighted instructions per sample-step; with a delay 3,297 -> 1,411). It cannot copy
+    across a conditional: this one branches on t >= 0 (unbatched in the time loops; a batched t
+    gives a select of the two), and the branch taken is the identity, so no value changes; the
+    other (x + 0, never taken) keeps the branches distinct. Other platforms: the identity."""
+
+    def cpu(t, tree):
+        return jax.lax.cond(t >= 0, lambda x: x, lambda x: jax.tree.map(lambda a: a + 0, x), tree)
+
+    return jax.lax.platform_dependent(t, tree, cpu=cpu, default=lambda t, tree: tree)
+
+
 def rk4_increment(f, t, y, dt, k1=None):
     """dt * (k1 + 2 k2 + 2 k3 + k4) / 6 for dy/dt = f(t, y); pass k1 = f(t, y) when the caller
-    has already evaluated it (the Monte Carlo engine reads its signals for the metrics)."""
+    has already evaluated it (the Monte Carlo engine reads its signals for the metrics). The
+    stages k2..k4 are ``stored`` (t >= 0)."""
     k1 = f(t, y) if k1 is None else k1
-    k2 = f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y))
-    k3 = f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y))
-    k4 = f(t + dt, _axpy(dt, k3, y))
+    k2 = stored(t, f(t + 0.5 * dt, _axpy(0.5 * dt, k1, y)))
+    k3 = stored(t, f(t + 0.5 * dt, _axpy(0.5 * dt, k2, y)))
+    k4 = stored(t, f(t + dt, _axpy(dt, k3, y)))
     return jax.tree.map(lambda a, b, c, d: (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), k1, k2, k3, k4)
 
 

@@ -169,3 +169,26 @@ def test_bad_arguments_are_named(kwargs, match):
 def test_replace_rejects_unknown_field():
     with pytest.raises(TypeError, match="no field"):
         q.paper_params().replace(kapa1=2.0)
+
+
+def test_stored_stage_rates_change_no_value():
+    """integrate.stored (the RK4 stages' rates written once on the CPU) is the identity: bit for
+    bit, -0.0, NaN and inf included, with t unbatched (a conditional), batched (a select) and
+    under jvp; and on the CPU it is a conditional in the compiled loop."""
+    from quavjax.integrate import stored
+
+    x = {"a": jnp.array([-0.0, 1e-38, jnp.nan, jnp.inf, -3.5], jnp.float32), "b": jnp.float32(-0.0)}
+
+    def same(u, v):
+        for p, r in zip(jax.tree.leaves(u), jax.tree.leaves(v)):
+            np.testing.assert_array_equal(np.asarray(p).view(np.uint32), np.asarray(r).view(np.uint32))
+
+    same(jax.jit(stored)(jnp.float32(0.25), x), x)
+    tb = jnp.array([0.0, 1.0, 2.0], jnp.float32)
+    xb = jax.tree.map(lambda a: jnp.stack([a, a, a]), x)
+    same(jax.jit(jax.vmap(stored))(tb, xb), xb)
+    tang = jax.jvp(lambda a: stored(jnp.float32(1.0), a * 2.0), (jnp.arange(3.0),), (jnp.ones(3),))
+    np.testing.assert_array_equal(tang[1], 2.0 * np.ones(3))
+    if jax.default_backend() == "cpu":
+        hlo = jax.jit(stored).lower(jnp.float32(0.25), x).compile().as_text()
+        assert "conditional(" in hlo
