@@ -1,7 +1,7 @@
 """Where the loop's time goes on XLA CPU: fusions per RK4 step and width-weighted instructions,
 read from the optimised HLO of simulate_batch's time loop (issue 14, items 2 and 3).
 
-    python benchmarks/fusion_cost.py            # the paper's loop: one metric, default metrics, delay
+    python benchmarks/fusion_cost.py            # the paper's loop: one metric, default metrics; one metric under delay, gusts, noise
 
 Each case runs ``q.simulate_batch`` once (N = 1024 = one block, one CPU device, 100 steps) in
 its own process with ``--xla_dump_to``, finds the body of the time loop in the dumped
@@ -32,13 +32,21 @@ CASES = {
     "one_metric": ("none", '["final_e1"]'),
     "default_metrics": ("none", '"default"'),
     "delay_one_metric": ("delay", '["final_e1"]'),
+    "gusts_one_metric": ("gusts", '["final_e1"]'),
+    "noise_one_metric": ("noise", '["final_e1"]'),
 }
 RUN = """
 import jax.numpy as jnp, quavjax as q
 from quavjax import params as P
 b = P.broadcast_batch(q.paper_params(), {n})
+f = jnp.result_type(float)
 if "{dist}" == "delay":
-    b = b.replace(delay=jnp.full({n}, 0.05, jnp.result_type(float)))
+    b = b.replace(delay=jnp.full({n}, 0.05, f))
+elif "{dist}" == "gusts":
+    b = b.replace(gust_std=jnp.full(({n}, 3), 0.5, f), gust_omega=jnp.ones({n}, f), dist_seed=jnp.arange({n}, dtype=f))
+elif "{dist}" == "noise":
+    b = b.replace(noise_p=jnp.full(({n}, 3), 0.01, f), noise_v=jnp.full(({n}, 3), 0.02, f),
+                  noise_period=jnp.full({n}, 0.02, f), dist_seed=jnp.arange({n}, dtype=f))
 q.simulate_batch(b, metrics={metrics}, t_final=0.1, dt=1e-3, progress=False)
 """
 
