@@ -26,8 +26,8 @@ def stored(t, tree):
     XLA's CPU fusion copies cheap elementwise producers into every fusion that reads them, so
     the stage states y + c dt k, and a rate that is cheap in them (the Pade sensor's, the
     position's), were recomputed through every earlier stage, in every fusion and every column
-    reading them (benchmarks/fusion_cost.py: the paper's loop with one metric, 1,357 -> 823
-    width-weighted instructions per sample-step; with a delay 3,297 -> 1,411). It cannot copy
+    reading them (benchmarks/fusion_cost.py: the paper's loop with one metric, 1,357 -> 817
+    width-weighted instructions per sample-step; with a delay 3,297 -> 1,405). It cannot copy
     across a conditional: this one branches on t >= 0 (unbatched in the time loops; a batched t
     gives a select of the two), and the branch taken is the identity, so no value changes; the
     other (x + 0, never taken) keeps the branches distinct. Other platforms: the identity."""

@@ -48,7 +48,9 @@ def _tree_where(c, a, b):
 
 
 def _all_finite(tree) -> jnp.ndarray:
-    """True if every leaf is finite (one isfinite of a sum: NaN and inf propagate through it)."""
+    """True if every element of every float leaf is finite. One reduction: XLA CPU does not copy
+    it into each consumer, as it did the cheap tail of the isfinite-of-a-sum this replaced (and
+    large finite values whose sum overflows are finite)."""
     leaves = [jnp.ravel(x) for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
     return jnp.all(jnp.isfinite(jnp.concatenate(leaves)))
 

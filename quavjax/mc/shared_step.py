@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from .. import sim
 from ..integrate import dense_eval, dopri5_step
-from ..kernel import Ctx, finalize
+from ..kernel import Ctx, _all_finite, finalize
 from .status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK, STATUS_UNFINISHED
 
 SAFETY, FAC_MIN, FAC_MAX = 0.9, 0.2, 10.0  # step controller (Hairer's dopri5 defaults)
@@ -44,10 +44,7 @@ def _per_sample_max(tree):
     return functools.reduce(jnp.maximum, leaves)
 
 
-def _finite(tree):
-    """(B,): every element of the sample finite (a reduction: XLA does not copy it into each consumer)."""
-    leaves = [jnp.isfinite(x.reshape(x.shape[0], -1)) for x in jax.tree.leaves(tree)]
-    return jnp.all(jnp.concatenate(leaves, axis=1), axis=1)
+_finite = jax.vmap(_all_finite)  # (B,): the kernel's health check of each sample
 
 
 def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model, law, metrics, max_steps,
