@@ -20,14 +20,13 @@ same tolerance (benchmarks/bench.py, part b).
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
 
 from .. import sim
 from ..integrate import dense_eval, dopri5_step
-from ..kernel import Ctx, _all_finite, finalize
+from ..kernel import Ctx, _all_finite, _max_abs, finalize
 from .status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK, STATUS_UNFINISHED
 
 SAFETY, FAC_MIN, FAC_MAX = 0.9, 0.2, 10.0  # step controller (Hairer's dopri5 defaults)
@@ -38,13 +37,9 @@ def _where(c, a, b):
     return jax.tree.map(lambda x, y: jnp.where(c.reshape(c.shape + (1,) * (x.ndim - 1)), x, y), a, b)
 
 
-def _per_sample_max(tree):
-    """The largest element of each sample over every leaf: (B,)."""
-    leaves = [jnp.max(x.reshape(x.shape[0], -1), axis=1) for x in jax.tree.leaves(tree)]
-    return functools.reduce(jnp.maximum, leaves)
-
-
-_finite = jax.vmap(_all_finite)  # (B,): the kernel's health check of each sample
+# (B,) per sample of the block: the kernel's health check and largest |element|
+_finite = jax.vmap(_all_finite)
+_max_abs_each = jax.vmap(_max_abs)
 
 
 def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model, law, metrics, max_steps,
@@ -130,7 +125,7 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
         st = dopri5_step(f, t, y, h, k1)
         live = status == STATUS_OK
         scale = jax.tree.map(lambda a, b: atol + rtol * jnp.maximum(jnp.abs(a), jnp.abs(b)), y, st.y1)
-        err = _per_sample_max(jax.tree.map(lambda e, s: jnp.abs(e) / s, st.err, scale))
+        err = _max_abs_each(jax.tree.map(lambda e, s: jnp.abs(e) / s, st.err, scale))
         trial_ok = _finite(st.y1) & _finite(st.k7)
         err = jnp.where(trial_ok & jnp.isfinite(err), err, jnp.inf)
         E = jnp.max(jnp.where(live, err, 0.0))
@@ -141,7 +136,7 @@ def block_solve(params, extras, setup, blowup, rtol, atol, *, dt, n_steps, model
 
         def on_accept(_):
             t1 = jnp.where(last, jnp.asarray(t_final, dtype), t + h)
-            small = _per_sample_max(jax.tree.map(jnp.abs, st.y1)) <= blowup
+            small = _max_abs_each(st.y1) <= blowup
             code = jnp.where(~trial_ok, STATUS_NONFINITE,
                              jnp.where(err > 1.0, STATUS_DIVERGED, jnp.where(small, STATUS_OK, STATUS_DIVERGED)))
             fail = live & (code != STATUS_OK)
