@@ -5,7 +5,7 @@ float32 roundoff from growing with the number of steps (the paper material notes
 dt = 1e-3 uncompensated over 20 s).
 
 Also here: one Dormand-Prince 5(4) step with its error estimate and dense output, the
-building block of the shared-step adaptive engine (quavjax/mc/shared_step.py).
+building block of the kernel's shared-step adaptive solver (quavjax/kernel.py).
 """
 
 from __future__ import annotations

@@ -118,11 +118,10 @@ def _record_position(sig, y):
 
 @functools.partial(jax.jit, static_argnames=("dt", "n_steps", "model", "law", "max_steps"))
 def _adaptive_positions_kernel(sub, setup, rtol, atol, *, dt, n_steps, model, law, max_steps):
-    from . import shared_step
-
     blowup = jnp.asarray(np.inf, jnp.result_type(sub.kappa1))
-    return shared_step.block_solve(sub, None, setup, blowup, rtol, atol, dt=dt, n_steps=n_steps, model=model, law=law,
-                                   metrics=(), max_steps=max_steps, every=1, record=_record_position)
+    solve = kernel.block_fn(integrator="dopri5", dt=dt, n_steps=n_steps, model=model, law=law, metrics=(),
+                            max_steps=max_steps, every=1, record=_record_position)
+    return solve(sub, None, setup, blowup, (rtol, atol))
 
 
 def _positions_adaptive(sub: Params, *, t_final, dt, model, law, reference, basis, rtol, atol, max_steps,

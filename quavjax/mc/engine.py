@@ -22,7 +22,7 @@ status: 0 ok, 1 diverged (some |state component| > blowup), 2 non-finite (state 
 fail_step: the step index k whose state failed (-1 if none).
 
 integrator="dopri5" replaces the per-sample RK4 scan by one shared-step adaptive solve per
-block (quavjax/mc/shared_step.py); dt is then the grid the metrics are sampled on.
+block (quavjax/kernel.py, the shared-step solver); dt is then the grid the metrics are sampled on.
 """
 
 from __future__ import annotations
@@ -45,9 +45,8 @@ from .. import sim
 from ..params import VECTOR_FIELDS, Params, check_params, field_names
 from ..reference import describe
 from . import metrics as metrics_mod
-from . import shared_step
 from .. import disturbance as dist_mod
-from ..kernel import _one_sample
+from ..kernel import _one_sample, block_fn
 from ..options import FLAT, ClosedLoop, Dopri5, Output, flat_keywords, from_flat
 from ..runner import Runner
 from .results import Results, TraceParts, param_columns
@@ -58,9 +57,9 @@ _STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", 
            "every")
 
 
-def _blocked(block_fn, block):
-    """Apply block_fn (a block of ``block`` samples -> per-sample outputs) to a local batch, one
-    block after another (lax.map), so the compiled per-block code does not depend on the chunk
+def _blocked(fn, block):
+    """Apply fn (kernel.block_fn's function: a block of ``block`` samples -> per-sample outputs)
+    to a local batch, one block after another (lax.map), so the compiled per-block code does not depend on the chunk
     size or on how many devices share the chunk: that is what makes results bitwise independent
     of both (for the shared-step integrator too: a block's step sequence depends only on it)."""
 
@@ -69,27 +68,10 @@ def _blocked(block_fn, block):
         nb = nloc // block
         split = lambda x: x.reshape((nb, block) + x.shape[1:])  # noqa: E731
         pe = jax.tree.map(split, (params, extras))
-        out = jax.lax.map(lambda a: block_fn(a[0], a[1], setup, blowup, tol), pe)
+        out = jax.lax.map(lambda a: fn(a[0], a[1], setup, blowup, tol), pe)
         return jax.tree.map(lambda x: x.reshape((nloc,) + x.shape[2:]), out)
 
     return local
-
-
-def _block_fn(*, dt, n_steps, model, law, metrics, compensated, unroll, integrator, max_steps, every=None,
-              record=None):
-    """(params, extras, setup, blowup, (rtol, atol)) of one block -> per-sample output dict
-    (and, with ``every``, the records of every sample of the block: traces)."""
-    if integrator == "dopri5":
-        def adaptive(p, ex, setup, blowup, tol):
-            return shared_step.block_solve(p, ex, setup, blowup, tol[0], tol[1], dt=dt, n_steps=n_steps, model=model,
-                                           law=law, metrics=metrics, max_steps=max_steps, every=every, record=record)
-
-        return adaptive
-    fn = functools.partial(
-        _one_sample, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
-        compensated=compensated, unroll=unroll, every=every, record=record,
-    )
-    return lambda p, ex, setup, blowup, tol: jax.vmap(fn, in_axes=(0, 0, None, None))(p, ex, setup, blowup)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC)
@@ -101,8 +83,8 @@ def _run_local(params, extras, setup, blowup, tol, *, dt, n_steps, model, law, m
     rounds differently, and partitioning changed the fusion of the attitude models). With
     ``every``, the blocks' traces are recorded too (the trace re-run of simulate_batch)."""
     record = None if every is None else (lambda sig, y: _trace_record(sig, y, law))
-    fn = _block_fn(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics, compensated=compensated,
-                   unroll=unroll, integrator=integrator, max_steps=max_steps, every=every, record=record)
+    fn = block_fn(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics, compensated=compensated,
+                  unroll=unroll, integrator=integrator, max_steps=max_steps, every=every, record=record)
     return _blocked(fn, block)(params, extras, setup, blowup, tol)
 
 

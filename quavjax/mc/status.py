@@ -1,5 +1,5 @@
-"""Per-sample status codes of a run: one definition for the fixed-step path (engine), the
-shared-step path (shared_step) and the tables that name them (results, report)."""
+"""Per-sample status codes of a run: one definition for the kernel's two solvers (fixed-step
+RK4, shared-step dopri5) and the tables that name them (results, report)."""
 
 STATUS_OK, STATUS_DIVERGED, STATUS_NONFINITE, STATUS_UNFINISHED = 0, 1, 2, 3
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_DIVERGED: "diverged", STATUS_NONFINITE: "non-finite",
