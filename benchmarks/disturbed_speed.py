@@ -31,7 +31,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 CASES = ("nominal", "gusts", "noise", "delay")
 DIRTY = " + uncommitted changes to the loop's files"
-LOOP_FILES = ("quavjax/disturbance.py", "quavjax/sim.py", "quavjax/integrate.py", "quavjax/mc/engine.py")
+LOOP_FILES = ("quavjax/disturbance.py", "quavjax/sim.py", "quavjax/integrate.py", "quavjax/kernel.py", "quavjax/mc/engine.py")
 
 
 def batches(n, noise_period=0.02, seed=0, noise_spread=0.0):

@@ -57,6 +57,8 @@ def _all_finite(tree) -> jnp.ndarray:
 
 
 def _max_abs(tree) -> jnp.ndarray:
+    """The largest |element| of the tree. Not a finiteness test: a NaN need not propagate through
+    it (vmapped, XLA CPU's vectorised max drops it), so every caller checks _all_finite apart."""
     leaves = [jnp.max(jnp.abs(x)) for x in jax.tree.leaves(tree)]
     return functools.reduce(jnp.maximum, leaves)
 
