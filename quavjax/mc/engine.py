@@ -158,10 +158,6 @@ def _hash_arrays(h, tree):
         h.update(a.tobytes())
 
 
-def _json_safe(x):
-    return json.loads(json.dumps(x, default=lambda o: repr(o)))
-
-
 def _trace_every(n_steps, trace_every):
     if trace_every is None:
         want = max(1, math.ceil(n_steps / 2000))
@@ -260,7 +256,7 @@ def simulate_batch(
 
     config = {
         "n": n, "t_final": float(t_final), "dt": dt, "n_steps": n_steps, "model": model, "law": law,
-        "reference": _json_safe(describe(setup.reference)),
+        "reference": _meta.jsonable(describe(setup.reference)),
         "basis": {"size": setup.basis.size, "width": float(np.asarray(setup.basis.width))},
         "psi_star": float(np.asarray(loop.psi_star)), "disturbance": repr(disturbance),
         "metrics": [repr(m) for m in metric_objs], "chunk_size": chunk, "n_chunks": n_chunks,
@@ -293,7 +289,7 @@ def simulate_batch(
         _hash_arrays(h, host)
         _hash_arrays(h, host_ex)
         _hash_arrays(h, setup)
-        st = runner.open_store(h.hexdigest(), n_chunks, _json_safe(config))
+        st = runner.open_store(h.hexdigest(), n_chunks, _meta.jsonable(config))
     layout = dict(n=n, chunk=chunk, n_chunks=n_chunks, n_steps=n_steps, st=st)
     if _only_chunks is not None:  # a campaign worker: its chunks only, into the shared store
         done = runner.run_share(launch, names, _only_chunks, **layout)
@@ -332,7 +328,7 @@ def simulate_batch(
         "versions": _meta.versions(),
         "xla": _xla.status(),
         "git": _meta.git_revision(),
-        "meta": _json_safe(meta or {}),
+        "meta": _meta.jsonable(meta or {}),
     }
     if st is not None:
         metadata["out_dir"] = os.path.abspath(runner.out_dir)
