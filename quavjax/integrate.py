@@ -108,6 +108,14 @@ _DP_D = (-12715105075.0 / 11282082432.0, 0.0, 87487479700.0 / 32700410799.0, -10
          701980252875.0 / 199316789632.0, -1453857185.0 / 822651844.0, 69997945.0 / 29380423.0)
 
 
+# the tableau as full (7, 7) rows (row i = the weights of stage i + 1; row 6 = b) and c (7,)
+_A_FULL = [[0.0] * 7 for _ in range(7)]
+for _i, _row in enumerate(_DP_A):
+    _A_FULL[_i + 1][: len(_row)] = list(_row)
+_A_FULL[6][:6] = list(_DP_B)
+_C_FULL = (0.0,) + _DP_C + (1.0,)
+
+
 class Dopri5Step(NamedTuple):
     y1: Any  # 5th-order solution at t + h
     k7: Any  # f(t + h, y1): the next step's k1 (first same as last)
@@ -115,40 +123,38 @@ class Dopri5Step(NamedTuple):
     dense: Any  # (r1, r2, r3, r4, r5) for dense_eval
 
 
-def _combine(h, weights, ks, y=None):
-    """(y +) h * sum_j weights_j ks_j over the nonzero weights, leaf by leaf, in stage order."""
-    terms = [(w, k) for w, k in zip(weights, ks) if w != 0.0]
-
-    def leaf(*xs):
-        base, rest = (xs[0], xs[1:]) if y is not None else (None, xs)
-        s = None
-        for (w, _), k in zip(terms, rest):
-            s = w * k if s is None else s + w * k
-        return h * s if base is None else base + h * s
-
-    return jax.tree.map(leaf, *([] if y is None else [y]), *[k for _, k in terms])
-
-
 def dopri5_step(f, t, y, h, k1) -> Dopri5Step:
     """One Dormand-Prince 5(4) step from (t, y) with k1 = f(t, y) (FSAL: 6 new evaluations).
     h may be an array broadcasting against the state leaves (one step per sample or shared).
 
-    The stages are written out and their rates k2..k7 ``stored`` (t >= 0; t unbatched in the
-    shared-step solver), as RK4's: written out without it, XLA CPU recomputed the stage chains
-    in every fusion reading them (5.5x slower than the loop over a stacked (7, ...) buffer of the
-    k's this replaces, which in turn took 1.3-1.4x the time of this: an ad-hoc run of one block
-    pair, N = 2048, the paper's loop at rtol 1e-4, 455 / 468 steps per block either way)."""
-    ks = [k1]
-    for c, row in zip(_DP_C, _DP_A):
-        ks.append(stored(t, f(t + c * h, _combine(h, row, ks, y))))
-    y1 = _combine(h, _DP_B, ks, y)
-    k7 = stored(t, f(t + h, y1))
-    ks.append(k7)
-    err = _combine(h, _DP_E, ks)
+    Stages 2-6 run as a loop (lax.fori_loop over a stacked (7, ...) buffer of the k's), so the
+    compiled loop body holds one evaluation of f: XLA CPU compiles the six stages written out
+    into fusions that ran 2-4x slower per evaluation (measured, benchmarks/ and the notes).
+    Written out with each stage rate ``stored`` (as RK4's) they ran 0.72-0.90x the time of this
+    loop warm, but compiled 1.5x longer (the first dopri5 call, N = 64: intermediary 7.4 -> 11.0 s,
+    full model 34 -> 54 s; CI's differential test 303 -> 519 s): tried on 2026-12-21, not kept."""
+    dtype = jax.tree.leaves(y)[0].dtype
+    a = jnp.asarray(_A_FULL, dtype)
+    c = jnp.asarray(_C_FULL, dtype)
+    K0 = jax.tree.map(lambda k: jnp.zeros((7,) + k.shape, k.dtype).at[0].set(k), k1)
+
+    def comb(row, K):  # h * sum_j row_j K_j over the stage axis
+        return jax.tree.map(lambda Kk: h * jnp.tensordot(row, Kk, axes=1), K)
+
+    def stage(i, K):
+        yi = jax.tree.map(jnp.add, y, comb(a[i], K))
+        ki = f(t + c[i] * h, yi)
+        return jax.tree.map(lambda Kk, kk: Kk.at[i].set(kk), K, ki)
+
+    K = jax.lax.fori_loop(1, 6, stage, K0)
+    y1 = jax.tree.map(jnp.add, y, comb(a[6], K))
+    k7 = f(t + h, y1)
+    K = jax.tree.map(lambda Kk, kk: Kk.at[6].set(kk), K, k7)
+    err = comb(jnp.asarray(_DP_E, dtype), K)
     r2 = jax.tree.map(jnp.subtract, y1, y)
     r3 = jax.tree.map(lambda a_, d: h * a_ - d, k1, r2)
     r4 = jax.tree.map(lambda d, b, c_: d - h * b - c_, r2, k7, r3)
-    r5 = _combine(h, _DP_D, ks)
+    r5 = comb(jnp.asarray(_DP_D, dtype), K)
     return Dopri5Step(y1, k7, err, (y, r2, r3, r4, r5))
 
 
