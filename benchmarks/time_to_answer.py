@@ -19,7 +19,7 @@ same devices (diffrax through ``jax.pmap``, one shard of the batch per device):
   tolerance on the subsample (fixed-step RK4 at the dt chosen from the tolerance);
 - diffrax Tsit5, shared step: each device's shard as ONE ODE (one step size, PID controller,
   max-norm error over the shard); and the whole batch as one ODE on one device (diffrax's own
-  way, which ran faster than its pmap here);
+  way; it ran 1.6-2.7x slower than the pmap in both recorded runs);
 - diffrax Tsit5, per sample: ``vmap`` of one solve per sample (each its own steps).
 Time = the warm call's wall (min over --repeats after one compile call, which is reported
 apart); the ratio is each row's time over diffrax's best. One process per dtype (x64 is fixed at

@@ -59,9 +59,9 @@ _STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", 
 
 def _blocked(fn, block):
     """Apply fn (kernel.block_fn's function: a block of ``block`` samples -> per-sample outputs)
-    to a local batch, one block after another (lax.map), so the compiled per-block code does not depend on the chunk
-    size or on how many devices share the chunk: that is what makes results bitwise independent
-    of both (for the shared-step integrator too: a block's step sequence depends only on it)."""
+    to a local batch, one block after another (lax.map), so the compiled per-block code does not
+    depend on the chunk size or on how many devices share the chunk: that is what makes results
+    bitwise independent of both (for the shared-step integrator too: a block's step sequence depends only on it)."""
 
     def local(params, extras, setup, blowup, tol):
         nloc = jax.tree.leaves(params)[0].shape[0]
