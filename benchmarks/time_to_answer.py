@@ -15,6 +15,10 @@ Methods, all as imported (``import quavjax``: its CPU settings, one device per c
 same devices (diffrax through ``jax.pmap``, one shard of the batch per device):
 - quavjax Dopri5: ``simulate_batch(pb, Dopri5(dt=t_final, rtol), Output(metrics=["final_e1"]))``,
   one shared adaptive step per block of 1024 samples (the subsample is checked as one block);
+- quavjax Dopri5, blocks of like stiffness: the same with ``Dopri5(group_by="stiffness")`` (the
+  batch run in blocks of like stiffness, quavjax/mc/grouping.py); its error is measured on the
+  subsample's members in the very blocks the timed run puts them in (each such block solved
+  with its dense output on the 0.01 s grid), since a member's steps depend on its block mates;
 - quavjax RK4: ``simulate_batch`` at the largest dt of the ladder t_final / n that meets the
   tolerance on the subsample (fixed-step RK4 at the dt chosen from the tolerance);
 - diffrax Tsit5, shared step: each device's shard as ONE ODE (one step size, PID controller,
@@ -31,6 +35,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import os
 import subprocess
 import sys
@@ -150,6 +155,37 @@ def worker(dtype, ns, tol, repeats):
         else:
             rows.append(dict(base, method="quavjax Dopri5", error=None, tried=tried))
 
+        # quavjax Dopri5 with the batch in blocks of like stiffness (Dopri5(group_by="stiffness")):
+        # the subsample's error measured in the blocks the timed run puts its members in
+        from quavjax.mc import engine, grouping
+
+        blocks, home = grouping.home_blocks(engine._host_batch(pb)[0], idx, setup, model="intermediary", law="scalar",
+                                            dtype=jnp.result_type(float), block=runner.block_size)
+
+        def dpg_err(rtol):
+            worst = 0.0
+            for b, m in enumerate(blocks):
+                ps = accuracy._positions_adaptive(jax.tree.map(lambda x: x[m], pb), t_final=T_FINAL, dt=GRID,
+                                                  model="intermediary", law="scalar", reference=None, basis=None,
+                                                  rtol=rtol, atol=rtol, max_steps=100_000)[0]
+                for j, s in enumerate(idx):
+                    if home[j] == b:
+                        row = int(np.flatnonzero(m == s)[0])
+                        worst = max(worst, err_of(ps[row:row + 1], ref[j:j + 1]))
+            return worst
+
+        rtol, e, tried = ladder(RTOLS, dpg_err)
+        if rtol is not None:
+            res = {}
+            solver = q.Dopri5(dt=T_FINAL, rtol=rtol, group_by="stiffness")
+            first, wall = timed(lambda: res.update(r=q.simulate_batch(pb, solver=solver, output=out, runner=runner)))
+            steps = res["r"].table["n_accepted"] + res["r"].table["n_rejected"]
+            rows.append(dict(base, method="quavjax Dopri5, blocks of like stiffness (group_by)",
+                             setting=f"rtol = atol = {rtol:g}", error=e, wall=wall, first=first,
+                             steps=f"mean {float(np.mean(steps)):.0f} per block", tried=tried))
+        else:
+            rows.append(dict(base, method="quavjax Dopri5, group_by stiffness", error=None, tried=tried))
+
         # quavjax RK4 at the dt chosen from the tolerance (its positions at every step)
         def rk_err(n_steps):
             ps = accuracy._positions(sub, t_final=T_FINAL, dt=T_FINAL / n_steps, save_every=1, model="intermediary",
@@ -219,6 +255,16 @@ def table(rows):
             ratio = f"{r['wall'] / best_d:.2f}" if best_d else ""
             out.append(f"| {r['dtype']} | {r['n']:,} | {r['method']} | {r['setting']} | {r['error']:.3g} | "
                        f"{r['wall']:.3f} | {r['first']:.2f} | {r['steps']} | {ratio} |")
+    out += ["", "Target (issue 14, item 1): quavjax's fastest route <= 0.43x diffrax's best, per dtype and N:"]
+    for key in sorted({(r["dtype"], r["n"]) for r in rows}):
+        group = [r for r in rows if (r["dtype"], r["n"]) == key and r.get("error") is not None]
+        best_d = min((r["wall"] for r in group if r["method"].startswith("diffrax")), default=None)
+        best_q = min(group, key=lambda r: r["wall"] if r["method"].startswith("quavjax") else math.inf, default=None)
+        if best_d is None or best_q is None or not best_q["method"].startswith("quavjax"):
+            out.append(f"- {key[0]}, N = {key[1]:,}: no ratio (a side met no rung of its ladder)")
+            continue
+        ratio = best_q["wall"] / best_d
+        out.append(f"- {key[0]}, N = {key[1]:,}: {best_q['method']} {ratio:.2f}x: {'met' if ratio <= 0.43 else 'NOT MET'}")
     return out
 
 

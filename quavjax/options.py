@@ -113,12 +113,17 @@ class Dopri5:
     (atol defaults to rtol); dt [s] is the grid the metrics are read on (states from the dense
     output); max_steps the most steps (accepted + rejected) per block, after which the block's
     unfinished samples get status 3. Not with sensor noise.
+    group_by: None (blocks of the batch's rows as given) or "stiffness": the batch is run in
+    blocks of samples of like stiffness (quavjax/mc/grouping.py), so most blocks take fewer
+    steps; the table keeps the batch's order. A sample's steps then depend on other block mates
+    than with the given order: its answer moves within the tolerance, not bit for bit.
     """
 
     dt: float = 1e-3
     rtol: float = 1e-6
     atol: Optional[float] = None
     max_steps: int = 100_000
+    group_by: Optional[str] = None
     name: ClassVar[str] = "dopri5"
 
     def __post_init__(self):
@@ -126,6 +131,8 @@ class Dopri5:
         _positive("rtol", self.rtol)
         _positive("atol", self.atol, nullable=True)
         _positive("max_steps", self.max_steps, integer=True)
+        if self.group_by not in (None, "stiffness"):
+            raise ValueError(f"group_by must be None or 'stiffness', got {self.group_by!r}")
 
     @property
     def tolerances(self) -> tuple[float, float]:

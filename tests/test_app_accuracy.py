@@ -41,3 +41,26 @@ def test_adaptive_integrator_from_the_command_line(tmp_path):
         validate(compose(["experiment=robustness", "integrator=dopri5", "integrator.rtol=0"]))
     with pytest.raises(ConfigError, match="Monte Carlo run"):
         run_experiment(compose(["integrator=dopri5", "jax.cache=false", "progress=false"]), str(tmp_path / "paper"))
+
+
+def test_stiffness_groups_from_the_command_line(tmp_path):
+    """integrator.group_by=stiffness: the run's blocks are of like stiffness, the accuracy check
+    solves each checked sample in its block of the run, and the report says how it ran."""
+    import pytest
+
+    from quavjax.app.schema import ConfigError, validate
+
+    cfg = compose(["experiment=robustness", "mc.n_samples=24", "mc.save_traces=2", "mc.worst_traces=0",
+                   "mc.check_accuracy=4", "integrator=dopri5", "integrator.group_by=stiffness",
+                   "integrator.t_final=2.0", "integrator.rtol=1e-6", "jax.cache=false", "progress=false"])
+    run_experiment(cfg, str(tmp_path / "mc"))
+    md = json.loads((tmp_path / "mc" / "mc_results.json").read_text())
+    assert md["config"]["group_by"] == "stiffness"
+    assert 0 < md["accuracy"]["max_pos_error"] < 1e-4 and md["accuracy"]["steps"]["blocks"] >= 1
+    text = (tmp_path / "mc" / "report.md").read_text()
+    assert f"one per block of {md['config']['block_size']} samples of like stiffness" in text
+    assert "the metric grid dt = 0.01 s (dense output)" in text
+    with pytest.raises(ConfigError, match="integrator.group_by must be null or stiffness"):
+        validate(compose(["experiment=robustness", "integrator=dopri5", "integrator.group_by=mass"]))
+    with pytest.raises(ConfigError, match="option of integrator=dopri5"):
+        validate(compose(["experiment=robustness", "integrator.group_by=stiffness"]))

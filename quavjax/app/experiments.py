@@ -330,7 +330,7 @@ def _run_mc(ctx: Context):
     it = ctx.cfg["integrator"]
     adaptive = {}
     if it.get("method", "rk4") == "dopri5":  # dt is the metric grid; the step adapts per block
-        adaptive = dict(integrator="dopri5", rtol=float(it["rtol"]))
+        adaptive = dict(integrator="dopri5", rtol=float(it["rtol"]), group_by=it.get("group_by"))
         kw.pop("compensated", None)
     meta = {"seed": int(m["seed"]), "spec": spec.to_dict(), "design": spec.design}
     if tol is not None:  # the user asked for an accuracy, not a dt
@@ -362,12 +362,13 @@ def _run_mc(ctx: Context):
         loop, solver, output, runner = from_flat("mc", {k: flat.pop(k) for k in list(flat) if k in FLAT})
         results = mc.simulate_batch(batch, loop, solver, output=output, runner=runner, **flat)
     if m["check_accuracy"]:  # the achieved error, measured after the run against a tight solve
-        extra = ({"integrator": "dopri5", "rtol": adaptive["rtol"]} if adaptive
+        extra = ({"integrator": "dopri5", "rtol": adaptive["rtol"], "group_by": adaptive["group_by"],
+                  "block_size": results.metadata["config"]["block_size"]} if adaptive
                  else {"compensated": kw["compensated"]})
         acc = mc.check_accuracy(batch, kw["dt"], subsample=m["check_accuracy"], seed=m["seed"], table=results.table,
                                 **extra, **structural)
         results.metadata["accuracy"] = {k: acc[k] for k in ("max_pos_error", "worst_index", "t_at_max", "indices",
-                                                            "n_compared", "not_comparable", "table_check") if k in acc}
+                                                            "n_compared", "not_comparable", "table_check", "grid", "steps") if k in acc}
         tc = acc["table_check"]
         if acc["not_comparable"]:
             log.info("accuracy: %d of %d checked samples diverge in the DOP853 reference too (%s): no position "

@@ -67,6 +67,8 @@ class IntegratorCfg:
     method: str = "rk4"  # fixed-step RK4 (the core integrator); "dopri5": shared-step adaptive
     #                     Dormand-Prince 5(4) per block, Monte Carlo runs only (dt = the metric grid)
     rtol: float = 1e-6  # dopri5 only: relative (= absolute) tolerance per state component
+    group_by: Optional[str] = None  # dopri5 only: "stiffness" runs the batch in blocks of like
+    #                                 stiffness (fewer steps; answers move within rtol); null: as sampled
     dt: float = 5e-3  # [s]
     t_final: float = 20.0  # [s]
     save_dt: float = 0.02  # [s] spacing of saved trace points (the same times whatever dt)
@@ -238,6 +240,12 @@ def _check_integrator(d: dict) -> dict:
     rt = _num("integrator.rtol", d.get("rtol", 1e-6))
     if not (math.isfinite(rt) and rt > 0):
         raise ConfigError(f"integrator.rtol must be a finite number > 0, got {rt}")
+    gb = d.get("group_by")
+    if gb not in (None, "stiffness"):
+        raise ConfigError(f"integrator.group_by must be null or stiffness, got {gb!r}")
+    if gb is not None and d["method"] != "dopri5":
+        raise ConfigError(f"integrator.group_by={gb} is an option of integrator=dopri5 (shared steps per block); "
+                          f"integrator.method is {d['method']}")
     from quavjax.sim import check_integrator_options
 
     try:  # the API's rules for combining them (simulate_batch), with the command line's keys

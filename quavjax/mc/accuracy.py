@@ -45,6 +45,8 @@ from ..options import RK4, ClosedLoop, Dopri5, FLAT, field_names as option_field
 from .. import controller, kernel, plant, sim
 from ..integrate import rk4_step
 from ..params import Params, field_names
+from ..runner import Runner
+from . import grouping
 
 
 
@@ -478,6 +480,7 @@ def check_accuracy(
     table=None,
     metrics="default",
     blowup: float = 1e6,
+    block_size: int = None,
     **flat,
 ) -> dict:
     """Max position error [m] of the run's integrator along the run, on a subsample, against a
@@ -502,6 +505,10 @@ def check_accuracy(
     (``table_check``: per metric the largest relative difference, and the samples whose status
     in the table disagrees with a reference that stayed finite and below blowup). ``metrics``:
     the run's metric set, ``blowup`` its divergence threshold (as simulate_batch's arguments).
+
+    Dopri5(group_by="stiffness"): each checked sample is solved in its block of the run (the
+    run's block_size, default Runner's), whose members decide its steps; ``steps`` is then the
+    largest count over those blocks. Otherwise the subsample is solved as one block.
     """
     if isinstance(solver, str):
         raise ValueError(f"check_accuracy: solver= is the run's solver object (quavjax.RK4 / Dopri5); the reference "
@@ -523,12 +530,28 @@ def check_accuracy(
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     idx = pick_subsample(params_batch, subsample, seed)
     host = _host(params_batch)
+    host_b = host
+    if isinstance(solver, Dopri5) and solver.group_by == "stiffness":
+        from .engine import _host_batch
+
+        host_b = _host_batch(params_batch)[0]
+        block_size = Runner().block_size if block_size is None else int(block_size)
     t0 = time.perf_counter()
     dist, noise_off = _check_disturbance(params_batch, disturbance, dt)
     kw = dict(t_final=t_final, model=model, law=law, reference=reference, basis=basis, disturbance=dist)
     steps = None
     with jax.enable_x64(dtype == jnp.float64):
-        if isinstance(solver, Dopri5):
+        if isinstance(solver, Dopri5) and solver.group_by == "stiffness":
+            # each checked sample solved in its own block of the run (its steps depend on its block mates)
+            i_rtol, i_atol = solver.tolerances
+            blocks, home = grouping.home_blocks(host_b, idx, sim.make_setup(reference, basis, loop.psi_star, dist),
+                                                model=model, law=law, dtype=dtype, block=block_size)
+            solved = [_positions_adaptive(_take(host_b, m, dtype), dt=dt, rtol=i_rtol, atol=i_atol,
+                                          max_steps=solver.max_steps, **kw) for m in blocks]
+            rk4 = np.stack([solved[b][0][int(np.flatnonzero(blocks[b] == s)[0])] for s, b in zip(idx, home)])
+            steps = {"accepted": max(x[1] for x in solved), "rejected": max(x[2] for x in solved),
+                     "blocks": len(blocks), "block_size": int(min(block_size, len(host_b["kappa1"])))}
+        elif isinstance(solver, Dopri5):
             i_rtol, i_atol = solver.tolerances
             rk4, n_acc, n_rej = _positions_adaptive(_take(host, idx, dtype), dt=dt, rtol=i_rtol, atol=i_atol,
                                                     max_steps=solver.max_steps, **kw)

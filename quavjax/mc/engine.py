@@ -47,6 +47,7 @@ from ..reference import describe
 from . import metrics as metrics_mod
 from .. import disturbance as dist_mod
 from ..kernel import _one_sample, block_fn
+from . import grouping
 from ..options import FLAT, ClosedLoop, Dopri5, Output, flat_keywords, from_flat
 from ..runner import Runner
 from .results import Results, TraceParts, param_columns
@@ -243,6 +244,14 @@ def simulate_batch(
         disturbance = dist_mod.spec_for(params_batch, dt)
     setup = sim.make_setup(loop.reference, loop.basis, loop.psi_star, disturbance)
     sim.check_integrator_options(integrator, noise=setup.disturbance is not None and setup.disturbance.noise)
+    # the run order (Dopri5(group_by="stiffness"): blocks of like stiffness); the table keeps the batch's
+    order = None
+    if adaptive and solver.group_by == "stiffness":
+        key = grouping.stiffness(host, setup, model=model, law=law, dtype=dtype)
+        order = grouping.block_order(key, chunk=chunk, block=block, n_devices=n_dev)
+        host = {f: v[order] for f, v in host.items()}
+        host_ex = None if host_ex is None else jax.tree.map(lambda x: x[order], host_ex)
+        trace_idx = np.argsort(order)[trace_idx]  # run rows of the chosen samples
     # per device: the replicated inputs, and its share of every chunk (contiguous rows)
     blowup = output.blowup
     dev_args = [jax.device_put((setup, jnp.asarray(blowup, dtype), jnp.asarray([rtol, atol], dtype)), d) for d in devs]
@@ -264,7 +273,8 @@ def simulate_batch(
         "dtype": np.dtype(dtype).name, "integrator": integrator,
     }
     if adaptive:
-        config.update({"rtol": float(rtol), "atol": float(atol), "max_steps": max_steps, "metric_dt": dt})
+        config.update({"rtol": float(rtol), "atol": float(atol), "max_steps": max_steps, "metric_dt": dt,
+                       "group_by": solver.group_by})
 
     def rows_inputs(idx, device):
         p = Params(**{f: np.asarray(v[idx], dtype=dtype) for f, v in host.items()})
@@ -314,7 +324,12 @@ def simulate_batch(
     all_idx = np.concatenate([trace_idx, worst_idx]).astype(np.int64)
     if len(all_idx):
         traces = _collect_traces(all_idx, len(trace_idx), lambda rows: rows_inputs(rows, devs[0]), chunk, block, n,
-                                 table, static=local_static, every=every, dev_args=dev_args[0], st=st)
+                                 table, static=local_static, every=every, dev_args=dev_args[0], st=st,
+                                 sample_index=None if order is None else order[all_idx])
+    if order is not None:  # back to the batch's order (the table was built in the run's)
+        inv = np.argsort(order)
+        table = {k: v[inv] for k, v in table.items()}
+        table["sample_index"] = np.arange(n, dtype=np.int64)
 
     metadata = {
         "config": config,
@@ -449,17 +464,20 @@ def _trace_part(idx, rows_inputs, chunk, block, n, table, *, static, every, dev_
 _PART_SMALL = ("status", "fail_step", "reproduces_table")
 
 
-def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, static, every, dev_args, st=None):
-    """Traces of the samples idx (chosen, then worst), in parts of at most ``chunk`` traces
+def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, static, every, dev_args, st=None,
+                    sample_index=None):
+    """Traces of the samples idx (rows of the run; chosen, then worst), in parts of at most ``chunk`` traces
     (consecutive rows of idx): each part is re-run (_trace_part) and copied into the returned
     arrays, or, with a store st (out_dir), written to its own part file and dropped, the result
     then reading them on access (results.TraceParts). Memory held by the re-run: one part (at
     most chunk traces) and one block's records; without out_dir, plus the returned traces.
-    Parts already in st for this run and selection are loaded, not re-run (resume)."""
+    Parts already in st for this run and selection are loaded, not re-run (resume). sample_index:
+    the samples' indices in the batch where the run's rows are in another order (default idx)."""
     m = len(idx)
     n_rec = static["n_steps"] // every + 1
     ks = np.arange(n_rec) * every
-    small = {"t": (ks * static["dt"]).astype(np.float64), "sample_index": idx,
+    sample_index = np.asarray(idx if sample_index is None else sample_index, np.int64)
+    small = {"t": (ks * static["dt"]).astype(np.float64), "sample_index": sample_index,
              "selected_by": np.array(["chosen"] * n_chosen + ["worst"] * (m - n_chosen)),
              "status": np.zeros(m, np.int8), "fail_step": np.zeros(m, np.int32),
              "reproduces_table": np.ones(m, bool)}
@@ -493,7 +511,7 @@ def _collect_traces(idx, n_chosen, rows_inputs, chunk, block, n, table, *, stati
     bad = np.flatnonzero(~small["reproduces_table"])
     if bad.size:
         warnings.warn(f"simulate_batch: the trace re-run of {len(set(idx[bad].tolist()))} sample(s) did not "
-                      f"reproduce the table bit for bit (first: sample {int(idx[bad[0]])}); this "
+                      f"reproduce the table bit for bit (first: sample {int(sample_index[bad[0]])}); this "
                       "process's XLA settings give non-repeatable results", RuntimeWarning, stacklevel=3)
     if st is not None:
         return TraceParts(small, paths, specs, run_key=st.key, trace_key=trace_key)

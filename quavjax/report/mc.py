@@ -349,7 +349,12 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
                                   "sample's curve ends at its failure."))
 
     integ = str(cfg.get("integrator", "rk4"))
-    integ_words = ("RK4 dt" if integ == "rk4" else f"{integ} (adaptive steps), metric grid dt") if integ else "dt"
+    if integ == "dopri5":  # the shared step: its tolerance and blocks, as the run set them
+        like = " of like stiffness" if cfg.get("group_by") == "stiffness" else ""
+        integ_words = (f"dopri5 (adaptive steps at rtol {_fmt(cfg.get('rtol'))}, one per block of "
+                       f"{cfg.get('block_size', '?')} samples{like}), metric grid dt")
+    else:
+        integ_words = ("RK4 dt" if integ == "rk4" else f"{integ} (adaptive steps), metric grid dt") if integ else "dt"
     ref = cfg.get("reference") or {}
     ref_words = f", {ref['kind']} reference" if isinstance(ref, dict) and ref.get("kind") else ""
     text = (
@@ -376,7 +381,8 @@ def section(results: Results, outdir, *, tol: float = 0.05, level: float = 0.95,
         if n_cmp:
             text += (f" Accuracy measured after the run: the largest position error of the run's integrator against "
                      f"SciPy DOP853 (rtol = atol = 1e-12) over the {n_cmp} checked samples that stay bounded (of the "
-                     f"stiffest, the least damped and random ones), at every step, is {_fmt(acc['max_pos_error'])} m "
+                     f"stiffest, the least damped and random ones), at {acc.get('grid', 'every step')}, is "
+                     f"{_fmt(acc['max_pos_error'])} m "
                      f"(sample {acc['worst_index']}, t = {_fmt(acc['t_at_max'])} s){skipped}.")
         else:
             text += (f" Accuracy after the run: none of the {len(acc['indices'])} checked samples stays bounded in the "
