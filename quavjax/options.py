@@ -105,6 +105,9 @@ class RK4:
         _positive("unroll", self.unroll, integer=True)
 
 
+GROUPINGS = (None, "stiffness")  # Dopri5.group_by: blocks as given / of like stiffness (quavjax/mc/grouping.py)
+
+
 @dataclasses.dataclass(frozen=True)
 class Dopri5:
     """Dormand-Prince 5(4), one adaptive step shared by each block of samples (simulate_batch).
@@ -131,7 +134,7 @@ class Dopri5:
         _positive("rtol", self.rtol)
         _positive("atol", self.atol, nullable=True)
         _positive("max_steps", self.max_steps, integer=True)
-        if self.group_by not in (None, "stiffness"):
+        if self.group_by not in GROUPINGS:
             raise ValueError(f"group_by must be None or 'stiffness', got {self.group_by!r}")
 
     @property

@@ -3,18 +3,20 @@
 The shared step (quavjax/kernel.py) takes one step size per block: the largest scaled error over
 the block decides, so a block takes about the steps of its stiffest sample. On the paper's
 workload (scalar law, random kappa1 in [1, 30], kappa2 in [2, 20]) a sample alone takes 280 steps
-at rtol 1e-4 (median; 459 at most; 7.3 kappa1 + 10.1 kappa2 + 43 explains 94 % of the variance:
-the steps are stability-bound), a random block of 1,024 takes 466. Ordering the batch so that
-each block holds samples of like stiffness lets most blocks take far fewer steps (320 on
-average for blocks of 1,024, 310 for 256; benchmarks/time_to_answer.py).
+at rtol 1e-4 (median of 256; 459 at most; 7.3 kappa1 + 10.1 kappa2 + 43 explains 94 % of the
+variance: the steps are stability-bound), a random block of 1,024 takes 466. Ordering the batch
+so that each block holds samples of like stiffness lets most blocks take far fewer steps (333
+on average for blocks of 1,024 and 324 for 256, N = 16,384; benchmarks/time_to_answer.py).
 
 Stiffness [choice]: the spectral radius rho of the closed loop's Jacobian J = d(dy/dt)/dy at t = 0
 and the initial state, per sample: any model, law, basis and disturbance (it is the vector field
 the solver steps). On 256 samples of that workload rho correlates 0.96 with a lone sample's
-step count, and blocks of 32 sorted by it take 329 steps on average (sorted by the step counts
-themselves: 302; by the Gershgorin bound: 335; random: 446). It is estimated as ||J^16||_F^(1/16)
-(Gelfand's formula; within a factor n^(1/16) of rho, 1.13 for n = 7: blocks of 32 then take 327),
-four 7x7 products instead of an eigenvalue solve (15 ms per 4,096 samples in LAPACK). Non-finite
+step count, and blocks of 32 sorted by it would take 329 steps on average (the largest lone
+count in each; sorted by those counts themselves: 302; by the Gershgorin bound: 335; random:
+446). It is estimated as ||J^16||_F^(1/16) (Gelfand's formula: >= rho, and -> rho as the power
+grows; on those samples 1.04-1.27 rho, correlation 0.996, blocks of 32: 327), by four products
+of the small Jacobian written as broadcast sums: 28 ms per 16,384 samples (an eigenvalue solve
+in LAPACK took 15 ms per 4,096, and XLA CPU's batched 7x7 dot 85 ms per 16,384). Non-finite
 values sort last.
 
 The order: samples sorted by stiffness (stable: ties keep their order), cut into blocks of
@@ -37,7 +39,6 @@ from jax.flatten_util import ravel_pytree
 from .. import sim
 from ..params import Params
 
-GROUPINGS = (None, "stiffness")
 _PIECE = 4096  # samples per Jacobian call (one compiled shape for every batch size)
 
 
