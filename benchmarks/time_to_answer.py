@@ -46,7 +46,7 @@ ROOT = os.path.dirname(HERE)
 T_FINAL = 20.0
 GRID = 0.01  # the grid the error is measured on [s]
 FINE = 40000  # the reference is solved on t_final / FINE; every ladder step count divides it
-RTOLS = (1e-3, 5e-4, 2e-4, 1e-4, 5e-5, 2e-5, 1e-5, 5e-6, 2e-6)  # loosest first
+RTOLS = (1e-3, 5e-4, 2e-4, 1e-4, 8e-5, 6e-5, 5e-5, 4e-5, 3e-5, 2e-5, 1e-5, 5e-6, 2e-6)  # loosest first
 RK4_STEPS = (1000, 1250, 1600, 2000, 2500, 4000, 5000, 8000)  # n: dt = t_final / n
 
 
