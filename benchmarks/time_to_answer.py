@@ -159,20 +159,15 @@ def worker(dtype, ns, tol, repeats):
         # the subsample's error measured in the blocks the timed run puts its members in
         from quavjax.mc import engine, grouping
 
-        blocks, home = grouping.home_blocks(engine._host_batch(pb)[0], idx, setup, model="intermediary", law="scalar",
+        host = engine._host_batch(pb)[0]
+        blocks, home = grouping.home_blocks(host, idx, setup, model="intermediary", law="scalar",
                                             dtype=jnp.result_type(float), block=runner.block_size)
 
         def dpg_err(rtol):
-            worst = 0.0
-            for b, m in enumerate(blocks):
-                ps = accuracy._positions_adaptive(jax.tree.map(lambda x: x[m], pb), t_final=T_FINAL, dt=GRID,
-                                                  model="intermediary", law="scalar", reference=None, basis=None,
-                                                  rtol=rtol, atol=rtol, max_steps=100_000)[0]
-                for j, s in enumerate(idx):
-                    if home[j] == b:
-                        row = int(np.flatnonzero(m == s)[0])
-                        worst = max(worst, err_of(ps[row:row + 1], ref[j:j + 1]))
-            return worst
+            ps = accuracy._positions_in_blocks(host, blocks, home, idx, dtype=jnp.result_type(float), t_final=T_FINAL,
+                                               dt=GRID, model="intermediary", law="scalar", reference=None, basis=None,
+                                               rtol=rtol, atol=rtol, max_steps=100_000)[0]
+            return err_of(ps, ref)
 
         rtol, e, tried = ladder(RTOLS, dpg_err)
         if rtol is not None:

@@ -27,7 +27,7 @@ T, DT, RTOL = 4.0, 0.1, 1e-4
 
 @pytest.mark.parametrize("n,chunk,block,devices", [(100, 32, 8, 2), (100, 96, 16, 3), (64, 64, 64, 1), (7, 8, 4, 2)])
 def test_block_order_deals_runs_of_the_ranking_over_the_devices(n, chunk, block, devices):
-    key = np.random.default_rng(n).permutation(n).astype(float)  # distinct keys: rank = key
+    key = np.random.default_rng(n).permutation(n).astype(float)  # distinct keys
     key[3] = np.nan  # non-finite keys sort last
     order = grouping.block_order(key, chunk=chunk, block=block, n_devices=devices)
     assert sorted(order.tolist()) == list(range(n))

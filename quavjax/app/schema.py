@@ -240,8 +240,10 @@ def _check_integrator(d: dict) -> dict:
     rt = _num("integrator.rtol", d.get("rtol", 1e-6))
     if not (math.isfinite(rt) and rt > 0):
         raise ConfigError(f"integrator.rtol must be a finite number > 0, got {rt}")
+    from quavjax.options import GROUPINGS
+
     gb = d.get("group_by")
-    if gb not in (None, "stiffness"):
+    if gb not in GROUPINGS:
         raise ConfigError(f"integrator.group_by must be null or stiffness, got {gb!r}")
     if gb is not None and d["method"] != "dopri5":
         raise ConfigError(f"integrator.group_by={gb} is an option of integrator=dopri5 (shared steps per block); "

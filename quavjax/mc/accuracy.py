@@ -141,6 +141,15 @@ def _positions_adaptive(sub: Params, *, t_final, dt, model, law, reference, basi
     return ps, int(np.asarray(out["n_accepted"])[0]), int(np.asarray(out["n_rejected"])[0])
 
 
+def _positions_in_blocks(host: dict, blocks, home, idx, *, dtype, **kw):
+    """(k, T, 3) positions of the samples idx, each from the shared-step solve of its block
+    blocks[home[j]] (grouping.home_blocks: the blocks a group_by="stiffness" run puts them in),
+    and the largest accepted / rejected step counts over those blocks. kw: _positions_adaptive's."""
+    solved = [_positions_adaptive(_take(host, m, dtype), **kw) for m in blocks]
+    ps = np.stack([solved[b][0][int(np.flatnonzero(blocks[b] == s)[0])] for s, b in zip(idx, home)])
+    return ps, max(x[1] for x in solved), max(x[2] for x in solved)
+
+
 def _check_common(tol, t_final, model, law):
     if not (isinstance(t_final, (int, float)) and math.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final must be a finite number > 0, got {t_final!r}")
@@ -532,7 +541,7 @@ def check_accuracy(
     host = _host(params_batch)
     host_b = host
     if isinstance(solver, Dopri5) and solver.group_by == "stiffness":
-        from .engine import _host_batch
+        from .engine import _host_batch  # every leaf with the sample axis (engine imports nothing of here)
 
         host_b = _host_batch(params_batch)[0]
         block_size = Runner().block_size if block_size is None else int(block_size)
@@ -546,11 +555,10 @@ def check_accuracy(
             i_rtol, i_atol = solver.tolerances
             blocks, home = grouping.home_blocks(host_b, idx, sim.make_setup(reference, basis, loop.psi_star, dist),
                                                 model=model, law=law, dtype=dtype, block=block_size)
-            solved = [_positions_adaptive(_take(host_b, m, dtype), dt=dt, rtol=i_rtol, atol=i_atol,
-                                          max_steps=solver.max_steps, **kw) for m in blocks]
-            rk4 = np.stack([solved[b][0][int(np.flatnonzero(blocks[b] == s)[0])] for s, b in zip(idx, home)])
-            steps = {"accepted": max(x[1] for x in solved), "rejected": max(x[2] for x in solved),
-                     "blocks": len(blocks), "block_size": int(min(block_size, len(host_b["kappa1"])))}
+            rk4, n_acc, n_rej = _positions_in_blocks(host_b, blocks, home, idx, dtype=dtype, dt=dt, rtol=i_rtol,
+                                                     atol=i_atol, max_steps=solver.max_steps, **kw)
+            steps = {"accepted": n_acc, "rejected": n_rej, "blocks": len(blocks),
+                     "block_size": int(min(block_size, len(host_b["kappa1"])))}
         elif isinstance(solver, Dopri5):
             i_rtol, i_atol = solver.tolerances
             rk4, n_acc, n_rej = _positions_adaptive(_take(host, idx, dtype), dt=dt, rtol=i_rtol, atol=i_atol,

@@ -245,13 +245,14 @@ def simulate_batch(
     setup = sim.make_setup(loop.reference, loop.basis, loop.psi_star, disturbance)
     sim.check_integrator_options(integrator, noise=setup.disturbance is not None and setup.disturbance.noise)
     # the run order (Dopri5(group_by="stiffness"): blocks of like stiffness); the table keeps the batch's
-    order = None
+    order = inv = None  # run row r holds sample order[r]; sample i sits in run row inv[i]
     if adaptive and solver.group_by == "stiffness":
         key = grouping.stiffness(host, setup, model=model, law=law, dtype=dtype)
         order = grouping.block_order(key, chunk=chunk, block=block, n_devices=n_dev)
+        inv = np.argsort(order)
         host = {f: v[order] for f, v in host.items()}
         host_ex = None if host_ex is None else jax.tree.map(lambda x: x[order], host_ex)
-        trace_idx = np.argsort(order)[trace_idx]  # run rows of the chosen samples
+        trace_idx = inv[trace_idx]  # run rows of the chosen samples
     # per device: the replicated inputs, and its share of every chunk (contiguous rows)
     blowup = output.blowup
     dev_args = [jax.device_put((setup, jnp.asarray(blowup, dtype), jnp.asarray([rtol, atol], dtype)), d) for d in devs]
@@ -327,7 +328,6 @@ def simulate_batch(
                                  table, static=local_static, every=every, dev_args=dev_args[0], st=st,
                                  sample_index=None if order is None else order[all_idx])
     if order is not None:  # back to the batch's order (the table was built in the run's)
-        inv = np.argsort(order)
         table = {k: v[inv] for k, v in table.items()}
         table["sample_index"] = np.arange(n, dtype=np.int64)
 

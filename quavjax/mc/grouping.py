@@ -5,8 +5,9 @@ the block decides, so a block takes about the steps of its stiffest sample. On t
 workload (scalar law, random kappa1 in [1, 30], kappa2 in [2, 20]) a sample alone takes 280 steps
 at rtol 1e-4 (median of 256; 459 at most; 7.3 kappa1 + 10.1 kappa2 + 43 explains 94 % of the
 variance: the steps are stability-bound), a random block of 1,024 takes 466. Ordering the batch
-so that each block holds samples of like stiffness lets most blocks take far fewer steps (333
-on average for blocks of 1,024 and 324 for 256, N = 16,384; benchmarks/time_to_answer.py).
+so that each block holds samples of like stiffness lets most blocks take far fewer steps (an
+ad-hoc run, N = 16,384: 333 on average for blocks of 1,024, 324 for 256; benchmarks/
+time_to_answer.py, N = 1e4 and 1e5: 339-342 against 467-470).
 
 Stiffness [choice]: the spectral radius rho of the closed loop's Jacobian J = d(dy/dt)/dy at t = 0
 and the initial state, per sample: any model, law, basis and disturbance (it is the vector field
