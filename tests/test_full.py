@@ -303,3 +303,23 @@ def test_full_vector_field_derivatives_are_finite_and_the_norm_mode_decays():
             rest = [np.asarray(a) for a in (d.p, d.v, d.adapt, d.inner.plant.omega, d.inner.plant.psi_a,
                                             d.inner.plant.cmd, d.inner.plant.cmd_rate, d.inner.plant.rotor)]
             assert max(float(np.max(np.abs(a))) for a in rest) < 1e-9, name
+
+
+def test_full_model_tables_do_not_depend_on_the_blocks_per_device_and_traces_reproduce_them():
+    """A device's share of 1, 2 or 3 blocks gives the same bits (1 and 3 compared; before the engine padded the
+    block loop's arrays to >= 3 blocks, XLA compiled the loop over one or two blocks differently and
+    the full model rounded differently there: 13 of 128 samples changed), and so the trace re-run
+    (one block) reproduces the table of a run of several blocks."""
+    import quavjax.mc as mc
+
+    spec = {"fields": {"kappa1": {"kind": "uniform", "low": 2, "high": 20},
+                       "kappa2": {"kind": "uniform", "low": 4, "high": 16},
+                       "K": {"kind": "uniform", "low": 0, "high": 1}}}
+    batch = mc.sample(spec, 48, seed=3, base=q.paper_params())
+    kw = dict(t_final=0.2, dt=1e-3, model="full", metrics=["final_e1", "max_U"], block_size=16, devices=1,
+              progress=False)
+    one = mc.simulate_batch(batch, chunk_size=16, **kw)  # a device's share: one block
+    three = mc.simulate_batch(batch, chunk_size=48, save_traces=[0, 17, 40], **kw)  # three blocks
+    for k in ("final_e1", "max_U", "status"):
+        np.testing.assert_array_equal(one.table[k], three.table[k], err_msg=k)
+    assert three.traces["reproduces_table"].all()

@@ -58,19 +58,42 @@ _STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", 
            "every")
 
 
+MIN_BLOCKS = 3  # the block loop reads arrays of at least this many blocks (see _blocked)
+
+
 def _blocked(fn, block):
     """Apply fn (kernel.block_fn's function: a block of ``block`` samples -> per-sample outputs)
-    to a local batch, one block after another (lax.map), so the compiled per-block code does not
+    to a local batch, one block after another (a loop), so the compiled per-block code does not
     depend on the chunk size or on how many devices share the chunk: that is what makes results
-    bitwise independent of both (for the shared-step integrator too: a block's step sequence depends only on it)."""
+    bitwise independent of both (for the shared-step integrator too: a block's step sequence
+    depends only on it), and what lets a trace re-run of one block reproduce the table.
+
+    XLA would otherwise compile a loop over one or two blocks differently from one over three or
+    more: it inlines a loop it knows runs once, and LLVM specialises the reads of the block's
+    inputs (a dynamic slice, clamped to the block count) when the count is 2, which changed how
+    the full model's fusions were vectorised and rounded (13 of 128 samples changed). So the loop's
+    inputs are padded to MIN_BLOCKS blocks (rows that are never run) and its trip count is hidden
+    from XLA (an optimization barrier): one, two or many blocks give the same bits."""
 
     def local(params, extras, setup, blowup, tol):
         nloc = jax.tree.leaves(params)[0].shape[0]
         nb = nloc // block
         split = lambda x: x.reshape((nb, block) + x.shape[1:])  # noqa: E731
         pe = jax.tree.map(split, (params, extras))
-        out = jax.lax.map(lambda a: fn(a[0], a[1], setup, blowup, tol), pe)
-        return jax.tree.map(lambda x: x.reshape((nloc,) + x.shape[2:]), out)
+        nbp = max(nb, MIN_BLOCKS)
+        if nbp > nb:
+            pe = jax.tree.map(lambda x: jnp.concatenate([x, jnp.broadcast_to(x[-1:], (nbp - nb,) + x.shape[1:])]), pe)
+        n_iter = jax.lax.optimization_barrier(jnp.int32(nb))
+        shapes = jax.eval_shape(lambda a: fn(a[0], a[1], setup, blowup, tol), jax.tree.map(lambda x: x[0], pe))
+        bufs = jax.tree.map(lambda s: jnp.zeros((nbp,) + s.shape, s.dtype), shapes)
+
+        def body(i, bufs):
+            a = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), pe)
+            o = fn(a[0], a[1], setup, blowup, tol)
+            return jax.tree.map(lambda b, v: jax.lax.dynamic_update_index_in_dim(b, v, i, 0), bufs, o)
+
+        out = jax.lax.fori_loop(jnp.int32(0), n_iter, body, bufs)
+        return jax.tree.map(lambda x: x[:nb].reshape((nloc,) + x.shape[2:]), out)
 
     return local
 
