@@ -307,9 +307,11 @@ def _scipy_reference(sub64: Params, t_eval, *, t_final, model, law, reference, b
 
     setup = sim.make_setup(reference, basis, disturbance=disturbance)
     k = int(np.shape(sub64.kappa1)[0])
-    p_first = jax.tree.map(lambda a: a[0], sub64)
-    _, unravel = ravel_pytree(sim.initial_state(p_first, setup.basis, law, model=model, setup=setup))
-    y0 = jax.vmap(lambda p: ravel_pytree(sim.initial_state(p, setup.basis, law, model=model, setup=setup))[0])(sub64)
+    # jitted: op by op, the full model's initial states compiled some 130 small programs
+    init = jax.jit(jax.vmap(lambda p: sim.initial_state(p, setup.basis, law, model=model, setup=setup)))
+    states = jax.tree.map(np.asarray, init(sub64))
+    unravel, _ = _state_unravel(setup, law, model, sub64)
+    y0 = np.concatenate([np.reshape(x, (k, -1)) for x in jax.tree.leaves(states)], axis=1)  # ravel_pytree's order
     dim = int(y0.shape[1])
 
     def rhs_one(p, t, y):
@@ -393,6 +395,17 @@ def _metrics_of_states(sub, ys, setup, *, dt, n_steps, model, law, metrics, unra
     return jax.vmap(one)(sub, ys)
 
 
+def _state_unravel(setup, law, model, batch):
+    """(ravel_pytree's flat-vector -> State map of one sample of ``batch``, that State's shapes),
+    from the shapes alone (nothing computed: the initial state run op by op compiled ~120 small
+    programs on the full model)."""
+    from jax.flatten_util import ravel_pytree
+
+    p = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a)[1:], np.asarray(a).dtype), batch)
+    shapes = jax.eval_shape(lambda q: sim.initial_state(q, setup.basis, law, model=model, setup=setup), p)
+    return ravel_pytree(jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes))[1], shapes
+
+
 class _Unravel:
     """Hashable flat-vector -> State map (static for jit)."""
 
@@ -412,15 +425,11 @@ class _Unravel:
 def _table_check(table, idx, sub64, ref_states, *, dt, n_steps, metrics, blowup, t_final, model, law, reference, basis,
                  disturbance, psi_star=0.0):
     """Table rows idx against the metrics of the tight solution (float64) on the same grid."""
-    from jax.flatten_util import ravel_pytree
-
     from .metrics import resolve
 
     metric_objs = resolve(metrics)
     setup = sim.make_setup(reference, basis, psi_star, disturbance=disturbance)
-    p0 = jax.tree.map(lambda a: a[0], sub64)
-    y0 = sim.initial_state(p0, setup.basis, law, model=model, setup=setup)
-    _, unravel = ravel_pytree(y0)
+    unravel, y0 = _state_unravel(setup, law, model, sub64)
     key = (model, law, str(jax.tree.structure(y0)), tuple(np.shape(x) for x in jax.tree.leaves(y0)))
     with np.errstate(invalid="ignore"):
         finite = np.all(np.isfinite(ref_states), axis=(1, 2)) & (np.max(np.abs(ref_states), axis=(1, 2)) <= blowup)
