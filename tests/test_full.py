@@ -306,10 +306,10 @@ def test_full_vector_field_derivatives_are_finite_and_the_norm_mode_decays():
 
 
 def test_full_model_tables_do_not_depend_on_the_blocks_per_device_and_traces_reproduce_them():
-    """A device's share of 1, 2 or 3 blocks gives the same bits (1 and 3 compared; before the engine padded the
-    block loop's arrays to >= 3 blocks, XLA compiled the loop over one or two blocks differently and
-    the full model rounded differently there: 13 of 128 samples changed), and so the trace re-run
-    (one block) reproduces the table of a run of several blocks."""
+    """A device's share of one block gives the bits of a share of three (before the engine padded
+    the block loop's arrays to >= 3 blocks, XLA compiled a loop over one or two blocks differently
+    and the full model rounded differently there: 13 of 128 samples changed), and so the trace
+    re-run (one block) reproduces the table of a run of several blocks."""
     import quavjax.mc as mc
 
     spec = {"fields": {"kappa1": {"kind": "uniform", "low": 2, "high": 20},

@@ -85,7 +85,11 @@ def _blocked(fn, block):
             pe = jax.tree.map(lambda x: jnp.concatenate([x, jnp.broadcast_to(x[-1:], (nbp - nb,) + x.shape[1:])]), pe)
         n_iter = jax.lax.optimization_barrier(jnp.int32(nb))
         shapes = jax.eval_shape(lambda a: fn(a[0], a[1], setup, blowup, tol), jax.tree.map(lambda x: x[0], pe))
-        bufs = jax.tree.map(lambda s: jnp.zeros((nbp,) + s.shape, s.dtype), shapes)
+        rows = lambda tree, r: jax.tree.map(lambda s: jnp.zeros((r,) + s.shape, s.dtype), tree)  # noqa: E731
+        # the table's columns in buffers of nbp blocks too (their writes compiled as for any count);
+        # trace records (the second part of an (outputs, records) pair) in nb: they are large, and no
+        # table value depends on how they are written
+        bufs = (rows(shapes[0], nbp), rows(shapes[1], nb)) if isinstance(shapes, tuple) else rows(shapes, nbp)
 
         def body(i, bufs):
             a = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), pe)
