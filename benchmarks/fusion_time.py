@@ -51,7 +51,7 @@ def self_times(events):
         by_tid[(e.get("pid"), e.get("tid"))].append(e)
     for evs in by_tid.values():
         evs.sort(key=lambda e: (e["ts"], -e.get("dur", 0)))
-        stack = []  # [end, name, child time]
+        stack = []  # [end, name, time of its children, duration]
         for e in evs + [None]:
             while stack and (e is None or e["ts"] >= stack[-1][0]):
                 end, name, child, dur = stack.pop()
@@ -83,8 +83,7 @@ def profile(q, batch, *, steps, block, metrics=None):
         shutil.rmtree(out, ignore_errors=True)
     n_blocks = -(-int(batch.kappa1.shape[0]) // block)
     ops = {k: v for k, v in times.items() if not k.startswith("$") and "ThunkExecutor" not in k}
-    runtime = sum(v[0] for k, v in times.items() if "ThunkExecutor::Execute" == k)
-    return {"ops": ops, "runtime_us": runtime, "per_step": steps * n_blocks}
+    return {"ops": ops, "runtime_us": times.get("ThunkExecutor::Execute", (0.0, 0))[0], "per_step": steps * n_blocks}
 
 
 def main(argv=None):

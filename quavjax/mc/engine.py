@@ -61,8 +61,9 @@ _STATIC = ("dt", "n_steps", "model", "law", "metrics", "compensated", "unroll", 
 MIN_BLOCKS = 3  # the block loop reads arrays of at least this many blocks (see _blocked)
 
 
-def _blocked(fn, block):
-    """Apply fn (kernel.block_fn's function: a block of ``block`` samples -> per-sample outputs)
+def _blocked(fn, block, *, records=False):
+    """Apply fn (kernel.block_fn's function: a block of ``block`` samples -> per-sample outputs,
+    or with ``records`` the pair (outputs, trace records))
     to a local batch, one block after another (a loop), so the compiled per-block code does not
     depend on the chunk size or on how many devices share the chunk: that is what makes results
     bitwise independent of both (for the shared-step integrator too: a block's step sequence
@@ -87,9 +88,8 @@ def _blocked(fn, block):
         shapes = jax.eval_shape(lambda a: fn(a[0], a[1], setup, blowup, tol), jax.tree.map(lambda x: x[0], pe))
         rows = lambda tree, r: jax.tree.map(lambda s: jnp.zeros((r,) + s.shape, s.dtype), tree)  # noqa: E731
         # the table's columns in buffers of nbp blocks too (their writes compiled as for any count);
-        # trace records (the second part of an (outputs, records) pair) in nb: they are large, and no
-        # table value depends on how they are written
-        bufs = (rows(shapes[0], nbp), rows(shapes[1], nb)) if isinstance(shapes, tuple) else rows(shapes, nbp)
+        # trace records in nb: they are large, and no table value depends on how they are written
+        bufs = (rows(shapes[0], nbp), rows(shapes[1], nb)) if records else rows(shapes, nbp)
 
         def body(i, bufs):
             a = jax.tree.map(lambda x: jax.lax.dynamic_index_in_dim(x, i, keepdims=False), pe)
@@ -113,7 +113,7 @@ def _run_local(params, extras, setup, blowup, tol, *, dt, n_steps, model, law, m
     record = None if every is None else (lambda sig, y: _trace_record(sig, y, law))
     fn = block_fn(dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics, compensated=compensated,
                   unroll=unroll, integrator=integrator, max_steps=max_steps, every=every, record=record)
-    return _blocked(fn, block)(params, extras, setup, blowup, tol)
+    return _blocked(fn, block, records=every is not None)(params, extras, setup, blowup, tol)
 
 
 def _tilt(a):
