@@ -139,10 +139,7 @@ def attitude_basis(count: int = 16, low: float = -9.0, high: float = 9.0, width:
         raise ValueError(f"attitude basis count must be >= 1, got {count}")
     if not width > 0:
         raise ValueError(f"attitude basis width must be > 0, got {width}")
-    c = np.linspace(low, high, count) if count > 1 else np.array([(low + high) / 2])
-    dtype = jnp.result_type(float)
-    cls = getattr(rbf, "DiagonalBasis", rbf.Basis)  # the diagonal fast path of basis._log_features
-    return cls(jnp.asarray(np.repeat(c[:, None], 9, axis=1), dtype), jnp.asarray(width, dtype))
+    return rbf.diagonal_basis(count, low, high, width, 9)
 
 
 def euler_rate_matrix(eta):

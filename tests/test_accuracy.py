@@ -123,7 +123,7 @@ def test_basis_fast_paths_match_direct_formula():
         np.testing.assert_allclose(rbf.features(diag, chi), rbf.features(plain, chi), rtol=1e-5, atol=1e-30)
     # the marker survives jit (pytree node type) and a _replace drops it (new centres may not be diagonal)
     out = jax.jit(lambda b: b)(diag)
-    assert type(out) is rbf.DiagonalBasis
+    assert type(out) is rbf.WindowedBasis
     assert type(diag._replace(width=jnp.asarray(2.0))) is rbf.Basis
     # a non-diagonal centre set given as DiagonalBasis would be wrong: the generic Basis stays right
     c = jnp.asarray(rng.uniform(-3, 3, (4, 6)))
