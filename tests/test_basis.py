@@ -109,3 +109,17 @@ def test_benchmark_compares_the_window_with_every_centre():
     assert r.returncode == 0, r.stderr[-2000:]
     assert "Window over every centre: kernel" in r.stdout and "statuses identical" in r.stdout
     assert "wrote" not in r.stdout
+
+
+def test_differential_harness_passes_the_window_and_catches_a_wrong_one():
+    """benchmarks/basis_differential.py on the paper's loop: the window is within rounding of every
+    centre; with a window of one centre (basis.WINDOW = 1, a subprocess of its own so no compiled
+    program is shared) the same row fails (its max_nn, S itself, moves beyond the tolerance)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = ("import sys; sys.path.insert(0, %r); import quavjax.basis as rbf; rbf.WINDOW = %d; "
+            "import basis_differential as B; sys.exit(B.main(['--only', 'intermediary-scalar-rk4-none']))")
+    for window, rc in ((rbf.WINDOW, 0), (1, 1)):
+        r = subprocess.run([sys.executable, "-c", code % (os.path.join(root, "benchmarks"), window)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == rc, (window, r.stdout[-1500:], r.stderr[-1500:])
+        assert "1 configurations" in r.stdout
