@@ -12,8 +12,9 @@ splits exactly into the part across the diagonal and the part along it,
 
 two sums of non-negative terms: no cancellation (the expansion ||chi||^2 - 2 c_i sum(chi) +
 n c_i^2, which a general basis uses, loses ~||chi||^2 ulps of the exponent: on tests/test_basis.py's
-points S's exponent is off by up to 6.3e-5 per unit in float32 with it, 7e-6 with the split). With evenly spaced centres (``paper_basis``: c_i = low + i d) the terms of S fall
-off as exp(-a k^2), a = n d^2 / w^2, k centres away from the nearest one: when a >= 3 (the paper's
+points S's exponent is off by up to 6.3e-5 per unit in float32 with it, 7e-6 with the split).
+With evenly spaced centres (``paper_basis``: c_i = low + i d) the terms of S fall off as
+exp(-a k^2), a = n d^2 / w^2, k centres away from the nearest one: when a >= 3 (the paper's
 basis: a = 8.64) every centre but the 8 nearest c_i to m contributes less than 2e-21 of S, far below
 float64 rounding, and S is summed over those 8 only (`WindowedBasis`: 8 exponentials instead of
 P = 16; the bare kernel 1.38x / 1.57x faster in float32 / float64, simulate_batch 1.21x / 1.47x,
@@ -130,8 +131,8 @@ def _log_features(basis: Basis, chi: jnp.ndarray, scale) -> jnp.ndarray:
     n = chi.shape[0]
     if isinstance(basis, DiagonalBasis):
         m, r2 = _diagonal_split(chi)
-        d = m - c[:, 0]
-        return -scale * (r2 + n * (d * d))
+        off = m - c[:, 0]
+        return -scale * (r2 + n * (off * off))
     q = scale * _comp_sum([chi[j] * chi[j] for j in range(n)])
     a = (2.0 * scale) * c
     lin = _comp_sum([a[:, j] * chi[j] for j in range(n)])
