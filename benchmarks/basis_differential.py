@@ -82,7 +82,10 @@ def run(c, n, t_final, dt, which, perturb=None):
         return {k: np.asarray(v) for k, v in r.table.items()}
 
 
-def compare(c, n, t_final, dt):
+def compare(c, n, t_final, dt, run=run, which=("window", "every"), relative_only=RELATIVE_ONLY):
+    """One configuration's row: run(c, n, t_final, dt, which[0]) (the formula under test, also
+    the one perturbed for the rounding envelope) against which[1], scored as differential.py
+    scores two settings; the columns in relative_only also relative only (module docstring)."""
     import numpy as np
 
     import differential as D
@@ -90,7 +93,7 @@ def compare(c, n, t_final, dt):
 
     n_steps = round(t_final / dt)
     args = (c["dtype"], set(field_names()), c["integrator"], n_steps)
-    tw, te = run(c, n, t_final, dt, "window"), run(c, n, t_final, dt, "every")
+    tw, te = run(c, n, t_final, dt, which[0]), run(c, n, t_final, dt, which[1])
     row = {"config": D.name_of(c), **c, "statuses": np.bincount(tw["status"], minlength=4).tolist()}
     p = D.compare_tables(tw, te, *args)
     seeds = []
@@ -98,7 +101,7 @@ def compare(c, n, t_final, dt):
         tabs = [tw]
         for seed in range(1, D.ESCALATE_TO + 1):
             seeds.append(seed)
-            tabs.append(run(c, n, t_final, dt, "window", perturb=seed))
+            tabs.append(run(c, n, t_final, dt, which[0], perturb=seed))
             sensitive = np.zeros(len(tw["status"]), bool)
             for t in tabs[1:]:
                 sensitive |= D.sample_differs(tw, t, *args)[0]
@@ -113,7 +116,7 @@ def compare(c, n, t_final, dt):
     if seeds:
         ok &= ~sensitive
     s_bad = {}
-    for k in RELATIVE_ONLY:
+    for k in relative_only:
         a, b = tw[k].astype(np.float64), te[k].astype(np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
             bad = ok & ~(np.abs(a - b) <= rtol * np.maximum(np.abs(a), np.abs(b)))

@@ -44,9 +44,9 @@ delay >= 2 dt (checked). Noise is added after the delay. The attitude sensors ha
 Cost [issue 14]: ``gust`` and ``unit_noise`` compute these definitions from t, and that is what
 ``simulate``, the adaptive (dopri5) loop and the analyses use. The Monte Carlo RK4 loop
 (quavjax.mc.engine) instead computes the disturbance once per step for its three RK4 times
-(a Frame, carried in its scan) from per-run constants: gust phases advanced by a rotation,
-re-anchored to t every GUST_ANCHOR steps; noise samples hashed once per sensor instant and
-kept in a window; the Pade gains once. The same values to rounding, still a function of the
+(a Frame, carried in its scan) from per-run constants: each sinusoid evaluated once per step
+(at t_k + dt; the value at t_k + dt/2 from the half-angle identity); noise samples hashed once
+per sensor instant and kept in a window; the Pade gains once. The same values to rounding, still a function of the
 seed and of t only (not of dt, chunk or block layout); see "the time loop's fast path" below.
 """
 
@@ -229,6 +229,48 @@ def gust_components(params, n: int):
     return A, w, (2.0 * math.pi) * u[0]
 
 
+# sin for the gust sinusoids in float32: Cody-Waite reduction by pi/2 (its leading part has 8
+# significant bits, so n * _PIO2[0] is exact for |n| < 2**16), then the minimax polynomials of
+# Cephes' sinf / cosf on [-pi/4, pi/4]. XLA's CPU backend does not vectorise jnp.sin inside a
+# fusion in float32: 4.2-4.7 ns against 0.6-0.7 ns per element for this one (ad hoc, 2026-12-21,
+# A sin(w t + phi) summed over a (1024, 3, 8) batch).
+_PIO2 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+_SIN32 = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+_COS32 = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+
+
+def sine(x):
+    """sin(x) for the gust sinusoids: jnp.sin, but in float32 the reduction and polynomials
+    above: within 1.1e-7 of sin(x) for |x| <= 1e6 (2 ulps of 1, where the rounding of x itself
+    moves sin(x) by up to |x| u = 0.03; tests/test_disturbance.py). Near 2**23, where
+    neighbouring float32 arguments lie a radian apart and w t + phi has no phase left, the
+    quadrant can be one off; the reduced argument is clipped to [-2.5, 2.5], so the value
+    stays within [-1, 1] (to 1e-3) for every x, not sin(x) there."""
+    if x.dtype != jnp.float32:
+        return jnp.sin(x)
+    n = jnp.round(x * (2.0 / math.pi))
+    r = jnp.clip(((x - n * _PIO2[0]) - n * _PIO2[1]) - n * _PIO2[2], -2.5, 2.5)
+    r2 = r * r
+    s = r + r * r2 * (_SIN32[0] + r2 * (_SIN32[1] + r2 * _SIN32[2]))
+    c = 1.0 - 0.5 * r2 + r2 * r2 * (_COS32[0] + r2 * (_COS32[1] + r2 * _COS32[2]))
+    q = n.astype(jnp.int32) & 3  # the quadrant: sin, cos, -sin, -cos of r
+    v = jnp.where((q & 1) == 1, c, s)
+    return jnp.where(q >= 2, -v, v)
+
+
+def _sum_last(x):
+    """Sum over the last axis, written out (stays in one fusion on XLA CPU)."""
+    total = x[..., 0]
+    for i in range(1, x.shape[-1]):
+        total = total + x[..., i]
+    return total
+
+
+def _sinusoids(A, w, phi, t):
+    """(3, n): A sin(w t + phi), each sinusoid of each axis."""
+    return A * sine(w * t + phi)
+
+
 def gust(t, params, spec: Spec, stage=None):
     """Gust acceleration (3,) at time t [m/s^2]; zeros when spec.n_gust == 0. stage: the
     disturbance at t (a Stage of the time loop's fast path, below), or None: computed from t."""
@@ -236,8 +278,7 @@ def gust(t, params, spec: Spec, stage=None):
         return jnp.zeros(3, jnp.asarray(params.gust_omega).dtype)
     if stage is not None:
         return stage.gust
-    A, w, phi = gust_components(params, spec.n_gust)
-    return jnp.sum(A * jnp.sin(w * t + phi), axis=-1)
+    return _sum_last(_sinusoids(*gust_components(params, spec.n_gust), t))
 
 
 def unit_noise(t, params, channels: int = 12):
@@ -305,7 +346,7 @@ def _scaled_noise(z, params):
 #
 # A fixed-step RK4 loop (quavjax.mc.engine) evaluates the vector field at t_k, t_k + dt/2 (twice)
 # and t_k + dt. ``prepare`` computes once per run what does not depend on t (the gust sinusoids'
-# amplitudes, frequencies, phases and their rotations by dt/2 and dt, the Pade gains). The
+# amplitudes, frequencies and phases, the half-angle factors, the Pade gains). The
 # carry holds the Frame of the current step (the disturbance at its three RK4 times) and what the
 # next frame is made from; ``advance`` returns the current frame and computes the next one. (The
 # frame is carried, not recomputed where it is used: XLA CPU would fuse its arithmetic into each
@@ -315,17 +356,17 @@ def _scaled_noise(z, params):
 # rounding: a function of the seed and of t only, not of dt, of the step count, of the chunk or
 # block layout.
 #
-# Gusts: every sinusoid is carried as its phasor (A sin theta, A cos theta), theta = w t + phi,
-# and rotated by w dt per step (two products and a sum per component); the value at t_k + dt/2
-# is the phasor rotated by w dt/2. Every GUST_ANCHOR steps the phasor is recomputed from t
-# (A sin, A cos of w t_k + phi, as ``gust`` computes it), so rounding cannot accumulate: between
-# anchors the carried phasor moves off the exact one by at most about 5 u A per step (u the unit
-# roundoff, 2**-24 in float32, 2**-53 in float64: c = cos(w dt), s = sin(w dt) rounded to u, and
-# the two products and the sum of each rotation), so by < 5 GUST_ANCHOR u A: 2e-5 A (float32),
-# 4e-14 A (float64), the order of ``gust``'s own rounding of its argument, |w t + phi| u A, a few
-# seconds into a run. A gust component is off by at most that times its sum(A) = gust_std
-# sqrt(2 n) (tests/test_disturbance.py checks the bound, float32 and float64, against a NumPy
-# reference of the definition).
+# Gusts: each step evaluates every sinusoid once, S_i(t_k + dt) = A_i sin(w_i (t_k + dt) + phi_i)
+# (``_sinusoids``, as ``gust`` does), and carries them to the next step, whose t_k values they
+# are. The value at t_k + dt/2 comes from the half-angle identity
+#     sin(theta) + sin(theta + 2 delta) = 2 cos(delta) sin(theta + delta),  delta = w dt / 2,
+# as (S_i(t_k) + S_i(t_k + dt)) / (2 cos(delta_i)), the factor computed once per run: exact in
+# real arithmetic, and off the definition by a few u A_i in floating point (u the unit roundoff),
+# below the |w t| u A_i that the rounding of the argument moves the definition itself by. Nothing
+# accumulates from step to step (each step's values come from t), so there is no anchor, no drift
+# and no conditional (tests/test_disturbance.py checks the bound, float32 and float64, against a
+# NumPy reference of the definition). It replaced phasors advanced by a rotation per step and
+# re-anchored every 64 steps: 1.25-1.6x faster gust loops (disturbed_speed.py, 2026-12-21).
 #
 # Noise: the window (z_J, z_J+1, z_J+2) of sensor samples, J = floor(t_k / noise_period), is
 # carried; it moves only when t_k passes a sensor instant, and then hashes one new sample
@@ -340,13 +381,10 @@ def _scaled_noise(z, params):
 # rounding error); a sample with a shorter period gets its stage values from ``unit_noise``
 # itself (computed only at the steps where its block holds such a sample).
 
-GUST_ANCHOR = 64  # steps between exact recomputations of the gust phases
-
-
 class Prep(NamedTuple):
     """Per-run constants of the fast path (() where the part is off)."""
 
-    gust: tuple  # (A, w, phi, cos(w dt/2), sin(w dt/2), cos(w dt), sin(w dt)), each (3, n)
+    gust: tuple  # (A, w, phi, 1 / (2 cos(w dt / 2))), each (3, n)
     noise: tuple  # (noise_period, noise_period >= dt)
     pade: tuple  # _pade_gains(delay)
 
@@ -371,7 +409,7 @@ class Carry(NamedTuple):
     """Carried from step k to step k + 1 (sim-independent: not part of the ODE state)."""
 
     frame: Frame  # step k's frame
-    gust: tuple  # phasors (A sin theta, A cos theta) at t_k + dt, each (3, n), or ()
+    gust: tuple  # (S(t_k + dt),): the sinusoids A sin(w t + phi) at t_k + dt, (3, n), or ()
     noise: tuple  # (J int32, (z_J, z_J+1, z_J+2) each (channels,)): the window of step k, or ()
 
 
@@ -414,8 +452,7 @@ def prepare(params, spec, dt: float):
     gust_p, noise_p, pade_p = (), (), ()
     if spec.n_gust:
         A, w, phi = gust_components(params, spec.n_gust)
-        half, whole = w * (0.5 * dt), w * dt
-        gust_p = (A, w, phi, jnp.cos(half), jnp.sin(half), jnp.cos(whole), jnp.sin(whole))
+        gust_p = (A, w, phi, 0.5 / jnp.cos(w * (0.5 * dt)))
     if spec.noise:
         noise_p = (params.noise_period, params.noise_period >= dt)
     if spec.delay:
@@ -423,35 +460,25 @@ def prepare(params, spec, dt: float):
     return Prep(gust_p, noise_p, pade_p)
 
 
-def _sum_last(x):
-    """Sum over the last axis, written out (stays in one fusion on XLA CPU)."""
-    total = x[..., 0]
-    for i in range(1, x.shape[-1]):
-        total = total + x[..., i]
-    return total
-
-
 def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
-    """(Frame of step k, gust phasors at t_k + dt, the noise window of step k). gust_in: the
-    phasors at t_k and their gust (recomputed from t_k when k % GUST_ANCHOR == 0, or always with
-    anchor=True); noise_in: the window of step k - 1 (moved here to J = floor(t_k / noise_period))."""
+    """(Frame of step k, the sinusoids at t_k + dt, the noise window of step k). gust_in: the
+    sinusoids at t_k and their gust, from the previous step (computed from t_k when
+    anchor=True: the first step); noise_in: the window of step k - 1 (moved here to
+    J = floor(t_k / noise_period))."""
     dtype = jnp.asarray(params.gust_omega).dtype
     t = jnp.asarray(k).astype(dtype) * dt  # the times RK4 evaluates at (integrate.rk4_increment)
     times = (t, t + 0.5 * dt, t + dt)
     gust_rows, noise_rows, gust_out, noise_out = (), (), (), ()
     if prep.gust:
-        A, w, phi, ch, sh, c1, s1 = prep.gust
-
-        def exact():  # the phasors A sin(theta), A cos(theta), theta = w t + phi as ``gust`` has it
-            theta = w * t + phi
-            P, Q = A * jnp.sin(theta), A * jnp.cos(theta)
-            return P, Q, _sum_last(P)
-
-        # the gust at t_k is the previous step's gust at t_{k-1} + dt (the same phasors) between anchors
-        P, Q, g0 = exact() if anchor else jax.lax.cond(k % GUST_ANCHOR == 0, exact, lambda: tuple(gust_in))
-        P1, Q1 = P * c1 + Q * s1, Q * c1 - P * s1  # rotated by w dt
-        gust_rows = (g0, _sum_last(P * ch + Q * sh), _sum_last(P1))
-        gust_out = (P1, Q1)
+        A, w, phi, half_angle = prep.gust
+        if anchor:
+            S0 = _sinusoids(A, w, phi, t)
+            g0 = _sum_last(S0)
+        else:  # the previous step's values at t_{k-1} + dt
+            S0, g0 = gust_in
+        S1 = _sinusoids(A, w, phi, t + dt)
+        gust_rows = (g0, _sum_last((S0 + S1) * half_angle), _sum_last(S1))
+        gust_out = (S1,)
     if prep.noise:
         period, fast = prep.noise
         J, W = noise_in
@@ -503,9 +530,9 @@ def init_carry(prep, params, k, dt: float, *, model: str = "intermediary"):
 
 def advance(prep, carry, k, params, dt: float):
     """(Frame of step k, carry of step k + 1); (None, carry) when prep is None. k: the step
-    index (int32; unbatched in the Monte Carlo loop, so the gust anchor is a real branch)."""
+    index (int32)."""
     if prep is None:
         return None, carry
-    # the gust at t_{k+1} is this frame's at t_k + dt (the same phasors), unless re-anchored
+    # the gust at t_{k+1} is this frame's at t_k + dt (the same sinusoids)
     gust_in = carry.gust + (carry.frame.gust[2],) if carry.gust else ()
     return carry.frame, Carry(*_frame(prep, params, k + 1, dt, gust_in, carry.noise, anchor=False))

@@ -105,6 +105,22 @@ def test_noise_is_continuous_interpolated_and_standard():
         assert np.all(np.isfinite(z6))
 
 
+def test_float32_sine_against_float64_sin():
+    """disturbance.sine (the gusts' float32 sin: a reduction and two polynomials) within 1.1e-7
+    of sin of the same float32 argument for |x| <= 1e6 and never outside [-1, 1] beyond; float64
+    is jnp.sin itself. A wrong coefficient or a quadrant off fails the first bound."""
+    rng = np.random.default_rng(0)
+    for hi, tol in ((1.0, 1.1e-7), (100.0, 1.1e-7), (1e6, 1.1e-7), (1e9, 1.001), (3e38, 1.001)):
+        x = np.concatenate([np.linspace(-hi, hi, 200_001), rng.uniform(-hi, hi, 200_000)]).astype(np.float32)
+        y = np.asarray(jax.jit(D.sine)(jnp.asarray(x)), np.float64)
+        ref = np.sin(x.astype(np.float64))
+        err = np.abs(y - ref) if tol < 1 else np.abs(y)
+        assert np.max(err) <= tol, (hi, np.max(err))
+    with jax.enable_x64(True):
+        x = jnp.linspace(-50.0, 50.0, 1001)
+        np.testing.assert_array_equal(np.asarray(D.sine(x)), np.asarray(jnp.sin(x)))
+
+
 def test_gust_rms_and_seed():
     with jax.enable_x64(True):
         std = np.array([0.5, 0.3, 0.2])
@@ -239,9 +255,9 @@ def _mixed_batch(n_rep=1):
 @pytest.mark.parametrize("x64", [True, False])
 def test_fast_path_frames_agree_with_the_definitions(x64):
     """Gust and noise at the three RK4 times of every step, sample by sample, against the
-    NumPy reference. Gusts within the docstring's bound on the rotation recurrence (5
-    GUST_ANCHOR u per sinusoid, plus the argument rounding |w t| u of the definition itself),
-    relative to sum(A): in float64 < 1e-12. Noise to the rounding of the interpolation: its
+    NumPy reference. Gusts within a few u per sinusoid (the sine's polynomials, the
+    half-angle identity at t_k + dt/2) plus the argument rounding |w t| u of the definition
+    itself, relative to sum(A): in float64 < 1e-12. Noise to the rounding of the interpolation: its
     weight f = s - floor(s), s = t / noise_period, is known to ulp(s), times a slope |z_j+1 - z_j|
     <= 12 (XLA may divide by a reciprocal: the definition as compiled moves by as much), plus a
     few ulps of |z| <= 6: in float64 < 1e-14 (6 + s) for every period, below, at and above dt."""
@@ -260,7 +276,7 @@ def test_fast_path_frames_agree_with_the_definitions(x64):
         for r, tt in enumerate(times):
             g_ref, sum_a, theta = _ref_gust(tt, seed, host["gust_std"][i], host["gust_omega"][i])
             err = np.max(np.abs(fr.gust[r][i] - g_ref) / sum_a)
-            assert err <= (5 * D.GUST_ANCHOR + 2 * theta + 8) * u, (i, r, err)
+            assert err <= (2 * theta + 12) * u, (i, r, err)
             worst_g = max(worst_g, err)
             z_ref = _ref_unit_noise(tt, seed, host["noise_period"][i], 12)
             n_p, n_v, n_att = (a[i] for a in fr.noise[r])
