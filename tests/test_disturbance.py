@@ -368,3 +368,21 @@ def test_monte_carlo_loop_is_the_direct_definition_in_float64():
             e1 = np.linalg.norm(np.asarray(tr.e1), axis=-1)
             np.testing.assert_allclose(res.table["final_e1"][i], e1[-1], rtol=1e-10)
             np.testing.assert_allclose(res.table["max_e1"][i], e1.max(), rtol=1e-10)
+
+
+def test_gust_differential_passes_the_fast_path_and_catches_a_wrong_sine():
+    """benchmarks/gust_differential.py on one float32 row: the fast path (disturbance.sine, the
+    half-angle identity) is within rounding of the definition at every stage with jnp.sin; with
+    the sine's leading coefficient off by 4 % (-0.16 for -1/6: sin wrong by up to 3e-3) the same
+    row fails. Each run in a subprocess of its own, so no compiled program is shared."""
+    import pathlib
+    import subprocess
+    import sys
+
+    bench = str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks")
+    code = ("import sys; sys.path.insert(0, %r); import quavjax.disturbance as D; D._SIN32 = (%r,) + D._SIN32[1:]; "
+            "import gust_differential as G; sys.exit(G.main(['--full', '--only', 'intermediary-scalar-rk4-gusts-float32']))")
+    for c0, rc in ((D._SIN32[0], 0), (-0.16, 1)):
+        r = subprocess.run([sys.executable, "-c", code % (bench, c0)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == rc, (c0, r.stdout[-1500:], r.stderr[-1500:])
+        assert "1 configurations with gusts" in r.stdout
