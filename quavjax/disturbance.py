@@ -46,8 +46,9 @@ Cost [issue 14]: ``gust`` and ``unit_noise`` compute these definitions from t, a
 (quavjax.mc.engine) instead computes the disturbance once per step for its three RK4 times
 (a Frame, carried in its scan) from per-run constants: each sinusoid evaluated once per step
 (at t_k + dt; the value at t_k + dt/2 from the half-angle identity); noise samples hashed once
-per sensor instant and kept in a window; the Pade gains once. The same values to rounding, still a function of the
-seed and of t only (not of dt, chunk or block layout); see "the time loop's fast path" below.
+per sensor instant and kept in a window; the Pade gains once. The same values to rounding,
+still a function of the seed and of t only (not of dt, chunk or block layout); see "the time
+loop's fast path" below.
 """
 
 from __future__ import annotations
@@ -244,8 +245,8 @@ def sine(x):
     above: within 1.1e-7 of sin(x) for |x| <= 1e6 (2 ulps of 1, where the rounding of x itself
     moves sin(x) by up to |x| u = 0.03; tests/test_disturbance.py). Near 2**23, where
     neighbouring float32 arguments lie a radian apart and w t + phi has no phase left, the
-    quadrant can be one off; the reduced argument is clipped to [-2.5, 2.5], so the value
-    stays within [-1, 1] (to 1e-3) for every x, not sin(x) there."""
+    quadrant can be one off; the reduced argument is clipped to [-2.5, 2.5], where both
+    polynomials stay within [-1, 1], so the value does for every x (not sin(x) there)."""
     if x.dtype != jnp.float32:
         return jnp.sin(x)
     n = jnp.round(x * (2.0 / math.pi))
@@ -366,7 +367,8 @@ def _scaled_noise(z, params):
 # accumulates from step to step (each step's values come from t), so there is no anchor, no drift
 # and no conditional (tests/test_disturbance.py checks the bound, float32 and float64, against a
 # NumPy reference of the definition). It replaced phasors advanced by a rotation per step and
-# re-anchored every 64 steps: 1.25-1.6x faster gust loops (disturbed_speed.py, 2026-12-21).
+# re-anchored every 64 steps: the gust loop ran 1.19-1.37x faster on 2 devices, 1.67x on one
+# (ad-hoc A/B in one process, simulate_batch, N = 16,384, 2,000 steps, 2026-12-21).
 #
 # Noise: the window (z_J, z_J+1, z_J+2) of sensor samples, J = floor(t_k / noise_period), is
 # carried; it moves only when t_k passes a sensor instant, and then hashes one new sample
