@@ -54,24 +54,31 @@ def every_centre_attitude_basis():
         full.attitude_basis = orig
 
 
-def run(c, n, t_final, dt, which, perturb=None):
-    """The configuration's table with the window (which="window") or every centre ("every")."""
-    import jax
-    import numpy as np
-
+def setup(c, n, t_final, dt, perturb=None):
+    """(simulate_batch's keyword arguments, the seeded batch) of configuration c, as
+    differential.py runs it; the batch perturbed by PERTURB_ULPS with sign pattern ``perturb``.
+    Call inside jax.enable_x64(c["dtype"] == "float64")."""
     import differential as D
-    import quavjax as q
-    from quavjax import basis as rbf
 
     kw = dict(t_final=t_final, dt=dt, model=c["model"], law=c["law"], progress=False,
               integrator="dopri5" if c["integrator"] == "dopri5" else "rk4",
               compensated=c["integrator"] == "rk4_compensated", reference=D.REFERENCE.get(c["model"]))
     if c["integrator"] == "dopri5":
         kw.update(rtol=D.SOLVER_RTOL[c["dtype"]], max_steps=20_000)
+    b = D.batch_for(c, n)
+    return kw, (b if perturb is None else D.perturbed(b, perturb))
+
+
+def run(c, n, t_final, dt, which, perturb=None):
+    """The configuration's table with the window (which="window") or every centre ("every")."""
+    import jax
+    import numpy as np
+
+    import quavjax as q
+    from quavjax import basis as rbf
+
     with jax.enable_x64(c["dtype"] == "float64"):
-        b = D.batch_for(c, n)
-        if perturb is not None:
-            b = D.perturbed(b, perturb)
+        kw, b = setup(c, n, t_final, dt, perturb)
         window = rbf.paper_basis()
         assert type(window) is rbf.WindowedBasis
         if which == "window":
@@ -127,8 +134,12 @@ def compare(c, n, t_final, dt, run=run, which=("window", "every"), relative_only
     return row
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def cli(argv, doc, select, compare_row, what="configurations", extra=lambda row: ""):
+    """The command line shared by the formula differentials: parse --full / --n / --t-final /
+    --dt / --only / --json, run compare_row(c, n, t_final, dt) for every configuration that
+    select(configs) keeps, print a line per row and the summary, write the report; exit status
+    1 if any row has a difference beyond rounding. extra(row): text added to a row's line."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--full", action="store_true", help="every configuration (differential.full_matrix)")
     ap.add_argument("--n", type=int, default=64)
     ap.add_argument("--t-final", type=float, default=2.0)
@@ -147,25 +158,30 @@ def main(argv=None):
     else:  # every pair of factor values, and every (model, integrator) pair
         configs = D.covering_matrix()
         configs += [c for c in D.ci_matrix() if c not in configs]
-    configs = [c for c in configs if ns.only in D.name_of(c)]
+    configs = [c for c in select(configs) if ns.only in D.name_of(c)]
     rows = []
     for c in configs:
-        row = compare(c, ns.n, ns.t_final, ns.dt)
+        row = compare_row(c, ns.n, ns.t_final, ns.dt)
         rows.append(row)
         worst = max(row["metrics_differ"].items(), key=lambda kv: kv[1]["max_rel"], default=None)
         print(f"{'ok  ' if row['ok'] else 'FAIL'} {row['config']}: statuses {row['statuses']}, bitwise {row['bitwise']}, "
               f"samples beyond tolerance {row['samples_differ']} (rounding-sensitive "
-              f"{row.get('rounding_sensitive', 0)}), unexplained {row['unexplained']}; max_nn relative change "
-              f"{row['relative_only']['max_nn']['max_rel']:.1e} ({row['relative_only']['max_nn']['n']} beyond)"
+              f"{row.get('rounding_sensitive', 0)}), unexplained {row['unexplained']}{extra(row)}"
               + (f"; largest metric change {worst[0]} {worst[1]['max_rel']:.1e}" if worst else ""), flush=True)
     bad = [r["config"] for r in rows if not r["ok"]]
     n_bit = sum(r["bitwise"] for r in rows)
-    print(f"\n{len(rows)} configurations, N = {ns.n}, {ns.t_final} s at dt = {ns.dt}: {n_bit} bitwise identical, "
+    print(f"\n{len(rows)} {what}, N = {ns.n}, {ns.t_final} s at dt = {ns.dt}: {n_bit} bitwise identical, "
           f"{len(rows) - len(bad)} within rounding, {len(bad)} with unexplained differences" + (f": {bad}" if bad else ""))
     if ns.json:
         with open(ns.json, "w") as fh:
             json.dump({"n": ns.n, "t_final": ns.t_final, "dt": ns.dt, "rows": rows}, fh, indent=1, default=str)
     return 1 if bad else 0
+
+
+def main(argv=None):
+    return cli(argv, __doc__, lambda configs: configs, compare,
+               extra=lambda row: (f"; max_nn relative change {row['relative_only']['max_nn']['max_rel']:.1e} "
+                                  f"({row['relative_only']['max_nn']['n']} beyond)"))
 
 
 if __name__ == "__main__":
