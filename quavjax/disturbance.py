@@ -232,9 +232,10 @@ def gust_components(params, n: int):
 
 # sin for the gust sinusoids in float32: Cody-Waite reduction by pi/2 (its leading part has 8
 # significant bits, so n * _PIO2[0] is exact for |n| < 2**16), then the minimax polynomials of
-# Cephes' sinf / cosf on [-pi/4, pi/4]. XLA's CPU backend does not vectorise jnp.sin inside a
-# fusion in float32: 4.2-4.7 ns against 0.6-0.7 ns per element for this one (ad hoc, 2026-12-21,
-# A sin(w t + phi) summed over a (1024, 3, 8) batch).
+# Cephes' sinf / cosf on [-pi/4, pi/4]. In the fusion that sums A sin(w t + phi) over the
+# sinusoids, XLA's CPU backend compiled jnp.sin to scalar code (no vector instructions in its
+# LLVM IR): 4.2-4.7 ns against 0.6-0.7 ns per element for this one (ad hoc, 2026-12-21, a
+# (1024, 3, 8) float32 batch; in a plain elementwise loop jnp.sin ran at 1.3 ns).
 _PIO2 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
 _SIN32 = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
 _COS32 = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
