@@ -12,6 +12,9 @@ median warm wall time and the ratio new / old. Workloads (float32, the import's 
                   default metrics, one device block loop per core
   dopri5          the same batch by the shared-step dopri5, 20 s, rtol = 1e-4, metrics on a 0.1 s
                   grid, default metrics
+  ideal_attitude  simulate_batch of that batch on model="ideal_attitude" ((4.1) as printed), N = 4096,
+                  2 s at dt = 1e-3, default metrics
+  ideal_limits    the same with tilt_max = 0.6 rad, thrust_max = 2 m g and uz_min = 0
   objective       analysis.objective.batch_metrics, N = 8192, 5 s at dt = 1e-2
   gradient        jax.grad of the tuning cost of one run, 5 s at dt = 1e-2 (checkpointed)
 """
@@ -45,6 +48,12 @@ elif name == "dopri5":
     pb = params_batch(4096, seed=0)
     run = lambda: qj.simulate_batch(pb, t_final=20.0, dt=0.1, integrator="dopri5", rtol=1e-4,
                                     progress=False).table["rms_e1"]
+elif name in ("ideal_attitude", "ideal_limits"):
+    pb = params_batch(4096, seed=0)
+    if name == "ideal_limits":
+        pb = pb.replace(tilt_max=jnp.full(4096, 0.6), thrust_max=2 * pb.m * pb.g, uz_min=jnp.zeros(4096))
+    run = lambda: qj.simulate_batch(pb, t_final=2.0, dt=1e-3, model="ideal_attitude",
+                                    progress=False).table["rms_e1"]
 elif name == "objective":
     pb = params_batch(8192, seed=0)
     cfg, ctx = ob.SimConfig(t_final=5.0, dt=1e-2), ob.make_context()
@@ -61,7 +70,7 @@ for _ in range(7):
 print(json.dumps({{"quavjax": qj.__file__, "first": first, "warm": min(walls)}}))
 '''
 
-WORKLOADS = ("simulate", "simulate_batch", "dopri5", "objective", "gradient")
+WORKLOADS = ("simulate", "simulate_batch", "dopri5", "ideal_attitude", "ideal_limits", "objective", "gradient")
 
 
 def time_one(tree: str, name: str) -> dict:

@@ -89,21 +89,59 @@ class IdealAttitude:
     attitude_states: ClassVar[bool] = False
 
     def realise(self, U, plant_x, params, att_noise=None):
-        att, up = shape_command(U, params)
-        return body_z(att) * up / params.m, up, att, plant_x
+        att, up = shape_command(U, params)  # the angles: signals only (unused ones are not computed)
+        return commanded_body_z(_floored(U, params), params) * up / params.m, up, att, plant_x
+
+
+def _floored(U, params):
+    return U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
 
 
 def shape_command(U, params):
     """(attitude (3,), thrust ()): (4.1) = (5.3) and u_p = m ||U|| (3.3) realising U, with the
     ideal_attitude model's optional shaping (floor uz_min on U_z, limits tilt_max, thrust_max);
     the full model's attitude and thrust commands too (full.realise, full.init_state)."""
-    U = U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
+    U = _floored(U, params)
     att = attitude_from_U(U, params.yaw)
     up = thrust(U, params.m)
     up = jnp.minimum(up, params.thrust_max)
     lim = params.tilt_max
     att = jnp.stack([jnp.clip(att[0], -lim, lim), jnp.clip(att[1], -lim, lim), att[2]])
     return att, up
+
+
+def commanded_body_z(U, params):
+    """R(Theta) e3 (2.2) at the attitude shape_command gives for U (already floored), without
+    the angles: (4.1) and the tilt limit in sines and cosines, read off U.
+
+    With a = Ux c_psi + Uy s_psi, b = Ux s_psi - Uy c_psi (U in the heading frame; a^2 + b^2 =
+    Ux^2 + Uy^2) and hats for a division by ||U||: sin phi = b^, cos phi = sqrt(a^2 + Uz^2)^ =: rho,
+    cos theta = |Uz^| / rho, sin theta = sign(Uz) a^ / rho. A limit lim < pi/2 that binds replaces
+    a pair by (cos lim, +-sin lim): |phi| > lim iff |b^| > sin lim, |theta| > lim iff
+    |a| cos lim > |Uz| sin lim. Unlimited, R e3 = (sign(Uz) a c_psi + b s_psi, sign(Uz) a s_psi -
+    b c_psi, |Uz|) / ||U||, = U / ||U|| when Uz > 0. Agrees with body_z(shape_command(U)[0]) to
+    rounding (tests/test_core.py) at no arctan, arcsin, sin or cos per step: XLA's CPU backend
+    calls those as scalar code inside the loop's fusions (benchmarks/attitude_differential.py)."""
+    sp, cp = jnp.sin(params.yaw), jnp.cos(params.yaw)
+    n = _safe_norm(U)
+    uz = jnp.where(jnp.abs(U[2]) < _TINY, _TINY, U[2])  # as attitude_from_U
+    a, b, z = (U[0] * cp + U[1] * sp) / n, (U[0] * sp - U[1] * cp) / n, uz / n
+    h = jnp.sqrt(a * a + z * z)
+    r = jnp.sqrt(h * h + b * b)  # 1 to rounding (below ||U|| = 1e-15: the floor of n)
+    sf, cf = b / r, h / r
+    level = h == 0  # a = 0 and z^2 below the smallest float: theta = arctan(0) = 0
+    sgn = jnp.where(uz > 0, 1.0, -1.0)  # sign(Uz), never 0 (z may underflow)
+    ct = jnp.where(level, 1.0, jnp.abs(z) / jnp.where(level, 1.0, h))
+    st = jnp.where(level, 0.0, sgn * a / jnp.where(level, 1.0, h))
+    lim = params.tilt_max
+    limited = lim < jnp.pi / 2  # arcsin and arctan stay within pi/2: a larger limit never binds
+    sl, cl = jnp.sin(jnp.where(limited, lim, 0.0)), jnp.cos(jnp.where(limited, lim, 0.0))
+    f_out = limited & (jnp.abs(sf) > sl)
+    sf, cf = jnp.where(f_out, jnp.sign(sf) * sl, sf), jnp.where(f_out, cl, cf)
+    t_out = limited & (jnp.abs(a) * cl > jnp.abs(z) * sl)
+    st, ct = jnp.where(t_out, jnp.sign(a) * sgn * sl, st), jnp.where(t_out, cl, ct)
+    cfst = cf * st
+    return jnp.stack([cfst * cp + sf * sp, cfst * sp - sf * cp, cf * ct])
 
 
 def accel(v: jnp.ndarray, a_in: jnp.ndarray, params) -> jnp.ndarray:

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import quavjax as q
@@ -47,6 +47,69 @@ def test_attitude_cannot_push_down(ux, uy, uz, yaw):
         realised = plant.body_z(att) * jnp.linalg.norm(U)
         assert float(realised[2]) >= 0.0 > uz
         assert float(jnp.linalg.norm(realised - U)) > 1e-3
+
+
+def _limits(yaw, tilt_max, uz_min=-math.inf):
+    return q.paper_params().replace(yaw=jnp.asarray(yaw), tilt_max=jnp.asarray(tilt_max), uz_min=jnp.asarray(uz_min))
+
+
+tilts = st.one_of(st.just(math.inf), st.floats(0.01, 3.5))
+
+
+@settings(max_examples=200, deadline=None)
+@given(comp, comp, st.one_of(st.floats(-50.0, 50.0), st.just(0.0), st.floats(-1e-6, 1e-6)), angles, tilts)
+def test_commanded_body_z_is_the_trigonometric_composition(ux, uy, uz, yaw, tilt):
+    """commanded_body_z (no angles) = body_z of shape_command's angles ((4.1) with the tilt limit),
+    float64, Uz of both signs, zero and tiny, limits that bind and that cannot (>= pi/2)."""
+    assume(math.hypot(ux, uy, uz) > 1e-12)  # below ||U|| = 1e-15 (the norm's floor) each is a convention
+    with jax.enable_x64(True):
+        U, p = jnp.array([ux, uy, uz]), _limits(yaw, tilt)
+        want = np.asarray(plant.body_z(plant.shape_command(U, p)[0]))
+        got = np.asarray(plant.commanded_body_z(U, p))
+        # the angles' route loses half the digits near |phi| = pi/2 (arcsin(1 - d) ~ pi/2 - sqrt(2 d)):
+        # up to sqrt(eps) ~ 1.5e-8 there (U = (6e-8, 3, 0): 1.49e-8 for the exact 1.99e-8)
+        np.testing.assert_allclose(got, want, atol=1e-7)
+        assert abs(np.linalg.norm(got) - 1.0) < 1e-14
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_commanded_body_z_within_rounding_of_the_exact_direction(dtype):
+    """Unlimited, R e3 is U / ||U|| for Uz > 0 and U with its heading-frame horizontal component
+    reversed for Uz < 0 (exact in closed form); the closed form is within 4 eps of it everywhere,
+    near-horizontal demands included, where arcsin's slope costs the angles' route digits."""
+    rng = np.random.default_rng(3)
+    n = 20_000
+    U = rng.normal(size=(n, 3)) * 10.0 ** rng.uniform(-3, 3, (n, 1))
+    U[: n // 10, 2] = 0.0
+    U[n // 10: n // 5, 2] *= 1e-4  # near-horizontal demands
+    yaw = rng.uniform(-4, 4, n)
+    with jax.enable_x64(dtype == "float64"):
+        Uj, yj = jnp.asarray(U, dtype), jnp.asarray(yaw, dtype)
+        p = q.params.broadcast_batch(q.paper_params(), n).replace(yaw=yj)
+        got = np.asarray(jax.jit(jax.vmap(plant.commanded_body_z))(Uj, p), np.float64)
+        trig = np.asarray(jax.jit(jax.vmap(lambda u, pp: plant.body_z(plant.shape_command(u, pp)[0])))(Uj, p),
+                          np.float64)
+    U, yaw = np.asarray(Uj, np.float64), np.asarray(yj, np.float64)  # the inputs as rounded
+    sp, cp = np.sin(yaw), np.cos(yaw)
+    a, b = U[:, 0] * cp + U[:, 1] * sp, U[:, 0] * sp - U[:, 1] * cp
+    s = np.where(U[:, 2] >= 0, 1.0, -1.0)  # Uz = 0 is taken as +1e-30, as (4.1) in attitude_from_U
+    exact = np.stack([s * a * cp + b * sp, s * a * sp - b * cp, np.abs(U[:, 2])], 1) / np.linalg.norm(U, axis=1)[:, None]
+    eps = np.finfo(dtype).eps
+    err = np.abs(got - exact).max()
+    assert err < 4 * eps, err  # the float64 reference rounds too
+    if dtype == "float32":  # what the closed form buys: the angles' route is off by far more there
+        assert np.abs(trig - exact).max() > 100 * eps
+
+
+def test_commanded_body_z_degenerate_demands():
+    """U = 0 and Uz = 0 give finite unit vectors: vertical for U = 0 (arctan(0), arcsin(0))."""
+    p = q.paper_params()
+    for dtype in ("float32", "float64"):
+        with jax.enable_x64(dtype == "float64"):
+            z = np.asarray(plant.commanded_body_z(jnp.zeros(3, dtype), p))
+            np.testing.assert_allclose(z, [0.0, 0.0, 1.0], atol=1e-6)
+            h = np.asarray(plant.commanded_body_z(jnp.array([3.0, -4.0, 0.0], dtype), p))
+            np.testing.assert_allclose(h, [0.6, -0.8, 0.0], atol=1e-6)
 
 
 def test_ideal_attitude_equals_intermediary_when_Uz_positive_throughout():
@@ -192,3 +255,20 @@ def test_stored_stage_rates_change_no_value():
     if jax.default_backend() == "cpu":
         hlo = jax.jit(stored).lower(jnp.float32(0.25), x).compile().as_text()
         assert "conditional(" in hlo
+
+
+def test_attitude_differential_passes_the_closed_form_and_catches_a_forgotten_limit(monkeypatch):
+    """benchmarks/attitude_differential.py on one float32 row with limits: the closed form is within
+    rounding of the angles' route; a closed form that forgets the tilt limit fails the same row."""
+    import pathlib
+
+    monkeypatch.syspath_prepend(str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    import attitude_differential as A
+
+    c = dict(model="ideal_attitude", law="scalar", integrator="rk4", disturbance="none", dtype="float32", limits=True)
+    row = A.compare(c, 64, 2.0, 0.01)
+    assert row["ok"] and row["config"].endswith("+limits"), row
+    right = plant.commanded_body_z
+    monkeypatch.setattr(plant, "commanded_body_z", lambda U, params: right(U, params.replace(tilt_max=jnp.inf)))
+    bad = A.compare(c, 64, 2.0, 0.01)
+    assert not bad["ok"] and bad["unexplained"] > 0, bad
