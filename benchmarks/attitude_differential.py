@@ -5,7 +5,7 @@ angles), for every configuration of the ideal_attitude model, each without and w
 answer may change beyond rounding.
 
     python benchmarks/attitude_differential.py            # the covering and CI rows of ideal_attitude
-    python benchmarks/attitude_differential.py --full     # every ideal_attitude configuration (40 rows)
+    python benchmarks/attitude_differential.py --full     # every ideal_attitude configuration (88 rows)
     python benchmarks/attitude_differential.py --only rk4-none-float32 --json out.json
 
 Each configuration runs twice: as benchmarks/differential.py seeds it (no limits: (4.1) as printed),

@@ -6,7 +6,8 @@ from a JAX profiler trace (issue 14, items 2 and 3; beside fusion_cost.py's stat
 
 Each case runs ``q.simulate_batch`` as imported (float32, RK4 at dt = 1e-3, blocks of 1024, ONE
 CPU device so the ops run on one thread in order) on the batches of benchmarks/disturbed_speed.py
-(nominal with the default metrics, nominal with one metric, gusts, noise, delay): one warm-up
+(nominal with the default metrics, nominal with one metric, gusts, noise, delay) and the nominal
+batch on the ideal_attitude and full models (the full model about a hover point): one warm-up
 call, then --repeats interleaved rounds of one call per case under ``jax.profiler.trace`` (per
 case the round with the least total time is kept). XLA's CPU runtime marks every op it runs (a
 fusion, a copy, a conditional, a loop ...) in the trace. Printed per case, per sample-step [ns]:
@@ -32,7 +33,10 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
-CASES = ("nominal", "one_metric", "gusts", "noise", "delay")
+CASES = ("nominal", "one_metric", "gusts", "noise", "delay", "ideal_attitude", "full")
+# the attitude models on the nominal batch (the full model about a hover point, as differential.py runs it)
+MODEL_CASES = {"ideal_attitude": dict(model="ideal_attitude"),
+               "full": dict(model="full", reference={"kind": "hover", "point": [0.0, 0.0, 1.0]})}
 
 
 def _events(trace_dir):
@@ -64,13 +68,13 @@ def self_times(events):
     return {k: (tot[k], cnt[k]) for k in tot}
 
 
-def profile(q, batch, *, steps, block, metrics=None):
+def profile(q, batch, *, steps, block, metrics=None, **extra):
     """{ops: {name: (self us, count)}, runtime_us, per_step}: one profiled call. ops: what XLA's
     CPU runtime ran (fusions, copies, conditionals, loops ...), each by its self time; runtime_us:
     the self time of its executors (the work between ops)."""
     import jax
 
-    kw = dict(t_final=steps * 1e-3, dt=1e-3, progress=False, devices=1, block_size=block)
+    kw = dict(t_final=steps * 1e-3, dt=1e-3, progress=False, devices=1, block_size=block, **extra)
     if metrics is not None:
         kw["metrics"] = metrics
     q.simulate_batch(batch, **kw)  # compile and warm up
@@ -114,9 +118,9 @@ def main(argv=None):
     best = {}
     for rnd in range(ns.repeats):  # interleaved rounds; per case, the round with the least total time
         for c in cases:
-            batch = data["nominal" if c == "one_metric" else c]
+            batch = data["nominal" if c == "one_metric" or c in MODEL_CASES else c]
             r = profile(q, batch, steps=ns.steps, block=ns.block_size,
-                        metrics=["final_e1"] if c == "one_metric" else None)
+                        metrics=["final_e1"] if c == "one_metric" else None, **MODEL_CASES.get(c, {}))
             total = sum(v[0] for v in r["ops"].values()) + r["runtime_us"]
             if c not in best or total < best[c][0]:
                 best[c] = (total, r)

@@ -15,6 +15,8 @@ median warm wall time and the ratio new / old. Workloads (float32, the import's 
   ideal_attitude  simulate_batch of that batch on model="ideal_attitude" ((4.1) as printed), N = 4096,
                   2 s at dt = 1e-3, default metrics
   ideal_limits    the same with tilt_max = 0.6 rad, thrust_max = 2 m g and uz_min = 0
+  full            simulate_batch of that batch on model="full" about a hover point (as
+                  benchmarks/differential.py runs it), N = 2048, 0.5 s at dt = 1e-3, default metrics
   objective       analysis.objective.batch_metrics, N = 8192, 5 s at dt = 1e-2
   gradient        jax.grad of the tuning cost of one run, 5 s at dt = 1e-2 (checkpointed)
 """
@@ -54,6 +56,10 @@ elif name in ("ideal_attitude", "ideal_limits"):
         pb = pb.replace(tilt_max=jnp.full(4096, 0.6), thrust_max=2 * pb.m * pb.g, uz_min=jnp.zeros(4096))
     run = lambda: qj.simulate_batch(pb, t_final=2.0, dt=1e-3, model="ideal_attitude",
                                     progress=False).table["rms_e1"]
+elif name == "full":
+    pb = params_batch(2048, seed=0)
+    run = lambda: qj.simulate_batch(pb, t_final=0.5, dt=1e-3, model="full", progress=False,
+                                    reference={{"kind": "hover", "point": [0.0, 0.0, 1.0]}}).table["rms_e1"]
 elif name == "objective":
     pb = params_batch(8192, seed=0)
     cfg, ctx = ob.SimConfig(t_final=5.0, dt=1e-2), ob.make_context()
@@ -70,7 +76,7 @@ for _ in range(7):
 print(json.dumps({{"quavjax": qj.__file__, "first": first, "warm": min(walls)}}))
 '''
 
-WORKLOADS = ("simulate", "simulate_batch", "dopri5", "ideal_attitude", "ideal_limits", "objective", "gradient")
+WORKLOADS = ("simulate", "simulate_batch", "dopri5", "ideal_attitude", "ideal_limits", "full", "objective", "gradient")
 
 
 def time_one(tree: str, name: str) -> dict:

@@ -61,6 +61,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import trig
+
 N_GUST = 8  # sinusoids per axis
 _U_MAX = 0.95  # frequency quantile cap: w <= 19 gust_omega
 SEED_MAX = 2**24  # integers are exact below this in float32
@@ -230,34 +232,11 @@ def gust_components(params, n: int):
     return A, w, (2.0 * math.pi) * u[0]
 
 
-# sin for the gust sinusoids in float32: Cody-Waite reduction by pi/2 (its leading part has 8
-# significant bits, so n * _PIO2[0] is exact for |n| < 2**16), then the minimax polynomials of
-# Cephes' sinf / cosf on [-pi/4, pi/4]. In the fusion that sums A sin(w t + phi) over the
-# sinusoids, XLA's CPU backend compiled jnp.sin to scalar code (no vector instructions in its
-# LLVM IR): 4.2-4.7 ns against 0.6-0.7 ns per element for this one (ad hoc, 2026-12-21, a
-# (1024, 3, 8) float32 batch; in a plain elementwise loop jnp.sin ran at 1.3 ns).
-_PIO2 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
-_SIN32 = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
-_COS32 = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
-
-
-def sine(x):
-    """sin(x) for the gust sinusoids: jnp.sin, but in float32 the reduction and polynomials
-    above: within 1.1e-7 of sin(x) for |x| <= 1e6 (2 ulps of 1, where the rounding of x itself
-    moves sin(x) by up to |x| u = 0.03; tests/test_disturbance.py). Near 2**23, where
-    neighbouring float32 arguments lie a radian apart and w t + phi has no phase left, the
-    quadrant can be one off; the reduced argument is clipped to [-2.5, 2.5], where both
-    polynomials stay within [-1, 1], so the value does for every x (not sin(x) there)."""
-    if x.dtype != jnp.float32:
-        return jnp.sin(x)
-    n = jnp.round(x * (2.0 / math.pi))
-    r = jnp.clip(((x - n * _PIO2[0]) - n * _PIO2[1]) - n * _PIO2[2], -2.5, 2.5)
-    r2 = r * r
-    s = r + r * r2 * (_SIN32[0] + r2 * (_SIN32[1] + r2 * _SIN32[2]))
-    c = 1.0 - 0.5 * r2 + r2 * r2 * (_COS32[0] + r2 * (_COS32[1] + r2 * _COS32[2]))
-    q = n.astype(jnp.int32) & 3  # the quadrant: sin, cos, -sin, -cos of r
-    v = jnp.where((q & 1) == 1, c, s)
-    return jnp.where(q >= 2, -v, v)
+# sin for the gust sinusoids: trig.sine (float32: a reduction and polynomials). In the fusion that
+# sums A sin(w t + phi) over the sinusoids, XLA's CPU backend compiled jnp.sin to scalar code (no
+# vector instructions in its LLVM IR): 4.2-4.7 ns against 0.6-0.7 ns per element for trig.sine (ad
+# hoc, 2026-12-21, a (1024, 3, 8) float32 batch; in a plain elementwise loop jnp.sin ran at 1.3 ns).
+sine = trig.sine
 
 
 def _sum_last(x):

@@ -76,6 +76,7 @@ import numpy as np
 
 from . import basis as rbf
 from . import plant
+from . import trig
 
 @dataclasses.dataclass(frozen=True)
 class Full:
@@ -253,13 +254,12 @@ def euler_of(q):
     # at |cos(theta)| of rounding size atan2(R32, R33) and atan2(R21, R11) are rounding noise (and
     # phi -/+ psi with them): read the lock there (float64: |cos| < 9e-13, float32: < 5e-4)
     lock = c2 < (_LOCK_EPS * jnp.finfo(c2.dtype).eps) ** 2
-    phi = jnp.arctan2(jnp.where(lock, 0.0, r32), jnp.where(lock, 1.0, r33))
-    theta = jnp.arctan2(-r31, jnp.sqrt(jnp.maximum(c2, _TINY)))
+    phi = trig.arctan2(jnp.where(lock, 0.0, r32), jnp.where(lock, 1.0, r33))
+    theta = trig.arctan2(-r31, jnp.sqrt(jnp.maximum(c2, _TINY)))
     # at the lock, psi from the first row/column pair that stays defined: R12, R22 give psi - phi
     r12 = 2 * (x * y - w * z)
     r22 = w * w - x * x + y * y - z * z
-    psi = jnp.where(lock, jnp.arctan2(-r12, jnp.where(lock, r22, 1.0)),
-                    jnp.arctan2(jnp.where(lock, 0.0, r21), jnp.where(lock, 1.0, r11)))
+    psi = trig.arctan2(jnp.where(lock, -r12, r21), jnp.where(lock, r22, r11))
     return jnp.stack([phi, theta, psi], axis=-1)
 
 

@@ -15,6 +15,8 @@ from typing import ClassVar
 
 import jax.numpy as jnp
 
+from . import trig
+
 MODELS = ("intermediary", "ideal_attitude", "full")  # "full": quavjax/full.py (needs attitude states)
 
 _TINY = 1e-30
@@ -62,9 +64,9 @@ def attitude_from_U(U: jnp.ndarray, yaw) -> jnp.ndarray:
     """
     sp, cp = jnp.sin(yaw), jnp.cos(yaw)
     n = _safe_norm(U)
-    phi = jnp.arcsin(jnp.clip((U[0] * sp - U[1] * cp) / n, -1.0, 1.0))
+    phi = trig.arcsin(jnp.clip((U[0] * sp - U[1] * cp) / n, -1.0, 1.0))
     uz = jnp.where(jnp.abs(U[2]) < _TINY, _TINY, U[2])
-    theta = jnp.arctan((U[0] * cp + U[1] * sp) / uz)
+    theta = trig.arctan((U[0] * cp + U[1] * sp) / uz)
     return jnp.stack([phi, theta, yaw + 0.0 * phi])
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import quavjax as q
-from quavjax import controller, disturbance as D, integrate, params as P, sim
+from quavjax import controller, disturbance as D, integrate, params as P, sim, trig
 
 HOVER = {"kind": "hover", "point": [0.0, 0.0, 1.0]}
 KW = dict(t_final=0.5, dt=5e-3, save_every=10, reference=HOVER)
@@ -103,22 +103,6 @@ def test_noise_is_continuous_interpolated_and_standard():
         # the first 6 channels do not depend on how many channels are drawn
         np.testing.assert_array_equal(np.asarray(D.unit_noise(jnp.asarray(0.123), pa, 6)), z6 := np.asarray(D.unit_noise(jnp.asarray(0.123), pa, 12))[:6])
         assert np.all(np.isfinite(z6))
-
-
-def test_float32_sine_against_float64_sin():
-    """disturbance.sine (the gusts' float32 sin: a reduction and two polynomials) within 1.1e-7
-    of sin of the same float32 argument for |x| <= 1e6 and never outside [-1, 1] beyond; float64
-    is jnp.sin itself. A wrong coefficient or a quadrant off fails the first bound."""
-    rng = np.random.default_rng(0)
-    for hi, tol in ((1.0, 1.1e-7), (100.0, 1.1e-7), (1e6, 1.1e-7), (1e9, 1.001), (3e38, 1.001)):
-        x = np.concatenate([np.linspace(-hi, hi, 200_001), rng.uniform(-hi, hi, 200_000)]).astype(np.float32)
-        y = np.asarray(jax.jit(D.sine)(jnp.asarray(x)), np.float64)
-        ref = np.sin(x.astype(np.float64))
-        err = np.abs(y - ref) if tol < 1 else np.abs(y)
-        assert np.max(err) <= tol, (hi, np.max(err))
-    with jax.enable_x64(True):
-        x = jnp.linspace(-50.0, 50.0, 1001)
-        np.testing.assert_array_equal(np.asarray(D.sine(x)), np.asarray(jnp.sin(x)))
 
 
 def test_gust_rms_and_seed():
@@ -380,9 +364,9 @@ def test_gust_differential_passes_the_fast_path_and_catches_a_wrong_sine():
     import sys
 
     bench = str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks")
-    code = ("import sys; sys.path.insert(0, %r); import quavjax.disturbance as D; D._SIN32 = (%r,) + D._SIN32[1:]; "
+    code = ("import sys; sys.path.insert(0, %r); import quavjax.trig as T; T._SIN32 = (%r,) + T._SIN32[1:]; "
             "import gust_differential as G; sys.exit(G.main(['--full', '--only', 'intermediary-scalar-rk4-gusts-float32']))")
-    for c0, rc in ((D._SIN32[0], 0), (-0.16, 1)):
+    for c0, rc in ((trig._SIN32[0], 0), (-0.16, 1)):
         r = subprocess.run([sys.executable, "-c", code % (bench, c0)], capture_output=True, text=True, timeout=300)
         assert r.returncode == rc, (c0, r.stdout[-1500:], r.stderr[-1500:])
         assert "1 configurations with gusts" in r.stdout

@@ -91,7 +91,9 @@ def test_command_shaping():
                                            rtol=1e-12, atol=1e-12)
             a_in, up_r, att_r, _ = plant.IdealAttitude().realise(U, (), p0)
             np.testing.assert_array_equal(np.asarray(att_r), np.asarray(att))
-            np.testing.assert_array_equal(np.asarray(a_in), np.asarray(plant.body_z(att) * up / p0.m))
+            # the realised force: R e3 read off U in closed form (commanded_body_z), to rounding
+            np.testing.assert_allclose(np.asarray(a_in), np.asarray(plant.body_z(att) * up / p0.m), rtol=1e-13,
+                                       atol=1e-13)
             att, up = plant.shape_command(U, p1)
             assert float(up) <= 8.0 and np.all(np.abs(np.asarray(att[:2])) <= 0.5)
             Uf = U.at[2].set(jnp.maximum(U[2], 1.0))
