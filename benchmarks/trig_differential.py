@@ -4,7 +4,7 @@ float32 configuration of the full model (its Euler read-out, euler_of, and its a
 (4.1) in plant.attitude_from_U): no answer may change beyond rounding.
 
     python benchmarks/trig_differential.py               # the covering and CI rows it selects, N = 64
-    python benchmarks/trig_differential.py --full        # every float32 full-model configuration (10 rows)
+    python benchmarks/trig_differential.py --full        # every float32 full-model configuration (22 rows)
     python benchmarks/trig_differential.py --only rk4-none --json out.json
 
 Float64 runs jnp's functions themselves (tests/test_trig.py), and the other models read these
