@@ -62,26 +62,10 @@ def with_limits(b, n, seed=0):
 
 def run(c, n, t_final, dt, which, perturb=None):
     """The configuration's table with the closed form (which="closed") or the angles ("angles")."""
-    import jax
-    import numpy as np
-
     import basis_differential as B
-    import differential as D
-    import quavjax as q
 
-    with jax.enable_x64(c["dtype"] == "float64"):
-        kw, b = B.setup(c, n, t_final, dt)
-        if c.get("limits"):
-            b = with_limits(b, n)
-        if perturb is not None:
-            b = D.perturbed(b, perturb)
-        jax.clear_caches()  # the two runs trace the same function differently
-        if which == "closed":
-            r = q.simulate_batch(b, **kw)
-        else:
-            with angles_route():
-                r = q.simulate_batch(b, **kw)
-        return {k: np.asarray(v) for k, v in r.table.items()}
+    return B.table_within(c, n, t_final, dt, perturb, within=None if which == "closed" else angles_route,
+                          adjust=with_limits if c.get("limits") else None)
 
 
 def compare(c, n, t_final, dt):

@@ -54,10 +54,10 @@ def every_centre_attitude_basis():
         full.attitude_basis = orig
 
 
-def setup(c, n, t_final, dt, perturb=None):
+def setup(c, n, t_final, dt, perturb=None, adjust=None):
     """(simulate_batch's keyword arguments, the seeded batch) of configuration c, as
-    differential.py runs it; the batch perturbed by PERTURB_ULPS with sign pattern ``perturb``.
-    Call inside jax.enable_x64(c["dtype"] == "float64")."""
+    differential.py runs it; changed by adjust(batch, n) where given, then perturbed by
+    PERTURB_ULPS with sign pattern ``perturb``. Call inside jax.enable_x64(c["dtype"] == "float64")."""
     import differential as D
 
     kw = dict(t_final=t_final, dt=dt, model=c["model"], law=c["law"], progress=False,
@@ -66,7 +66,25 @@ def setup(c, n, t_final, dt, perturb=None):
     if c["integrator"] == "dopri5":
         kw.update(rtol=D.SOLVER_RTOL[c["dtype"]], max_steps=20_000)
     b = D.batch_for(c, n)
+    b = b if adjust is None else adjust(b, n)
     return kw, (b if perturb is None else D.perturbed(b, perturb))
+
+
+def table_within(c, n, t_final, dt, perturb=None, within=None, adjust=None):
+    """The configuration's table (setup's batch), run inside the context manager ``within()``
+    where given: the formula differentials that swap a function of quavjax for its reference.
+    The compiled programs are cleared first (both runs trace the same function differently)."""
+    import jax
+    import numpy as np
+
+    import quavjax as q
+
+    with jax.enable_x64(c["dtype"] == "float64"):
+        kw, b = setup(c, n, t_final, dt, perturb, adjust)
+        jax.clear_caches()
+        with within() if within is not None else contextlib.nullcontext():
+            r = q.simulate_batch(b, **kw)
+        return {k: np.asarray(v) for k, v in r.table.items()}
 
 
 def run(c, n, t_final, dt, which, perturb=None):

@@ -45,21 +45,9 @@ def definition_gusts():
 
 def run(c, n, t_final, dt, which, perturb=None):
     """The configuration's table with the fast path (which="fast") or the definition ("definition")."""
-    import jax
-    import numpy as np
-
     import basis_differential as B
-    import quavjax as q
 
-    with jax.enable_x64(c["dtype"] == "float64"):
-        kw, b = B.setup(c, n, t_final, dt, perturb)
-        jax.clear_caches()  # the two runs trace the same function differently
-        if which == "fast":
-            r = q.simulate_batch(b, **kw)
-        else:
-            with definition_gusts():
-                r = q.simulate_batch(b, **kw)
-        return {k: np.asarray(v) for k, v in r.table.items()}
+    return B.table_within(c, n, t_final, dt, perturb, within=None if which == "fast" else definition_gusts)
 
 
 def main(argv=None):

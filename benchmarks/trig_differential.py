@@ -44,21 +44,9 @@ def xla_inverse_trig():
 
 def run(c, n, t_final, dt, which, perturb=None):
     """The configuration's table with quavjax.trig (which="trig") or jnp's functions ("xla")."""
-    import jax
-    import numpy as np
-
     import basis_differential as B
-    import quavjax as q
 
-    with jax.enable_x64(c["dtype"] == "float64"):
-        kw, b = B.setup(c, n, t_final, dt, perturb)
-        jax.clear_caches()  # the two runs trace the same function differently
-        if which == "trig":
-            r = q.simulate_batch(b, **kw)
-        else:
-            with xla_inverse_trig():
-                r = q.simulate_batch(b, **kw)
-        return {k: np.asarray(v) for k, v in r.table.items()}
+    return B.table_within(c, n, t_final, dt, perturb, within=None if which == "trig" else xla_inverse_trig)
 
 
 def main(argv=None):
