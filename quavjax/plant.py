@@ -122,8 +122,8 @@ def commanded_body_z(U, params):
     a pair by (cos lim, +-sin lim): |phi| > lim iff |b^| > sin lim, |theta| > lim iff
     |a| cos lim > |Uz| sin lim. Unlimited, R e3 = (sign(Uz) a c_psi + b s_psi, sign(Uz) a s_psi -
     b c_psi, |Uz|) / ||U||, = U / ||U|| when Uz > 0. Agrees with body_z(shape_command(U)[0]) to
-    rounding (tests/test_core.py) at no arctan, arcsin, sin or cos per step: XLA's CPU backend
-    calls those as scalar code inside the loop's fusions (benchmarks/attitude_differential.py)."""
+    rounding (tests/test_core.py, benchmarks/attitude_differential.py), with no arctan, arcsin,
+    sin or cos per step (XLA's CPU backend calls those per element inside the loop's fusions)."""
     sp, cp = jnp.sin(params.yaw), jnp.cos(params.yaw)
     n = _safe_norm(U)
     uz = jnp.where(jnp.abs(U[2]) < _TINY, _TINY, U[2])  # as attitude_from_U

@@ -29,7 +29,7 @@ _TAN_PI_8 = 0.4142135623730950
 def sine(x):
     """sin(x): jnp.sin, but in float32 the reduction and polynomials above: within 1.1e-7 of
     sin(x) for |x| <= 1e6 (2 ulps of 1, where the rounding of x itself moves sin(x) by up to
-    |x| u = 0.03; tests/test_disturbance.py). Near 2**23, where neighbouring float32 arguments
+    |x| u = 0.03; tests/test_trig.py). Near 2**23, where neighbouring float32 arguments
     lie a radian apart and there is no phase left, the quadrant can be one off; the reduced
     argument is clipped to [-2.5, 2.5], where both polynomials stay within [-1, 1], so the value
     does for every x (not sin(x) there)."""
