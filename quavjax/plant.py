@@ -117,13 +117,14 @@ def commanded_body_z(U, params):
     the angles: (4.1) and the tilt limit in sines and cosines, read off U.
 
     With a = Ux c_psi + Uy s_psi, b = Ux s_psi - Uy c_psi (U in the heading frame; a^2 + b^2 =
-    Ux^2 + Uy^2) and hats for a division by ||U||: sin phi = b^, cos phi = sqrt(a^2 + Uz^2)^ =: rho,
-    cos theta = |Uz^| / rho, sin theta = sign(Uz) a^ / rho. A limit lim < pi/2 that binds replaces
+    Ux^2 + Uy^2) and hats for a division by ||U||: sin phi = b^, cos phi = sqrt(a^2 + Uz^2)^ =: h
+    (both divided by sqrt(h^2 + b^2), 1 to rounding), cos theta = |Uz^| / h, sin theta =
+    sign(Uz) a^ / h. A limit lim < pi/2 that binds replaces
     a pair by (cos lim, +-sin lim): |phi| > lim iff |b^| > sin lim, |theta| > lim iff
     |a| cos lim > |Uz| sin lim. Unlimited, R e3 = (sign(Uz) a c_psi + b s_psi, sign(Uz) a s_psi -
     b c_psi, |Uz|) / ||U||, = U / ||U|| when Uz > 0. Agrees with body_z(shape_command(U)[0]) to
     rounding (tests/test_core.py, benchmarks/attitude_differential.py), with no arctan, arcsin,
-    sin or cos per step (XLA's CPU backend calls those per element inside the loop's fusions)."""
+    sin or cos per step (XLA's CPU backend called libm's scalar atanf per element for them)."""
     sp, cp = jnp.sin(params.yaw), jnp.cos(params.yaw)
     n = _safe_norm(U)
     uz = jnp.where(jnp.abs(U[2]) < _TINY, _TINY, U[2])  # as attitude_from_U

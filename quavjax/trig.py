@@ -1,12 +1,13 @@
 """Float32 sin and arctan2 written in jnp, for the loops where XLA's CPU backend compiles its own
 to scalar code.
 
-Inside the closed loop's large fusions XLA CPU (jaxlib 0.10.2) calls libm per element for float32
-sin (the gusts' summing fusion: 4.2-4.7 ns per element) and arctan / arcsin / arctan2 (the
-attitude read-outs: e.g. 24 scalar ``atanf`` calls per 8-wide loop iteration of one fusion),
-where these reductions and polynomials vectorise (sin 0.6-0.7 ns per element; measured ad hoc,
-2026-12-21). Float64 keeps jnp's functions: each function here returns ``jnp.<name>(x)`` unless
-its input is float32.
+Inside the closed loop's large fusions XLA CPU (jaxlib 0.10.2) compiled float32 sin to scalar
+code (the gusts' summing fusion: 4.2-4.7 ns per element, against 0.6-0.7 ns for ``sine`` here) and
+called libm's scalar ``atanf`` per element for (4.1)'s arctan / arcsin (24 calls per 8-wide loop
+iteration in the LLVM IR of one ideal_attitude fusion); measured ad hoc, 2026-12-21. Whether the
+arctan2 polynomial below vectorises in the full model's fusions was not checked (it ran 1.3x
+faster there: README, Speed). Float64 keeps jnp's functions: each function here returns
+``jnp.<name>(x)`` unless its input is float32.
 """
 
 from __future__ import annotations
