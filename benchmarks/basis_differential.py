@@ -154,7 +154,7 @@ def compare(c, n, t_final, dt, run=run, which=("window", "every"), relative_only
 
 def cli(argv, doc, select, compare_row, what="configurations", extra=lambda row: ""):
     """The command line shared by the formula differentials: parse --full / --n / --t-final /
-    --dt / --only / --json, run compare_row(c, n, t_final, dt) for every configuration that
+    --dt / --only / --skip / --json, run compare_row(c, n, t_final, dt) for every configuration that
     select(configs) keeps, print a line per row and the summary, write the report; exit status
     1 if any row has a difference beyond rounding. extra(row): text added to a row's line."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -163,6 +163,7 @@ def cli(argv, doc, select, compare_row, what="configurations", extra=lambda row:
     ap.add_argument("--t-final", type=float, default=2.0)
     ap.add_argument("--dt", type=float, default=0.01)
     ap.add_argument("--only", default="", help="run the rows whose name contains this text")
+    ap.add_argument("--skip", default="", help="comma-separated row names not to run (rows already run)")
     ap.add_argument("--json", default="", help="write the report here")
     ns = ap.parse_args(argv)
     if ns.n < 1:
@@ -176,7 +177,8 @@ def cli(argv, doc, select, compare_row, what="configurations", extra=lambda row:
     else:  # every pair of factor values, and every (model, integrator) pair
         configs = D.covering_matrix()
         configs += [c for c in D.ci_matrix() if c not in configs]
-    configs = [c for c in select(configs) if ns.only in D.name_of(c)]
+    skip = {name for name in ns.skip.split(",") if name}
+    configs = [c for c in select(configs) if ns.only in D.name_of(c) and D.name_of(c) not in skip]
     rows = []
     for c in configs:
         row = compare_row(c, ns.n, ns.t_final, ns.dt)
