@@ -58,17 +58,29 @@ def _all_finite(tree) -> jnp.ndarray:
 
 def _max_abs(tree) -> jnp.ndarray:
     """The largest |element| of the tree. Not a finiteness test: a NaN need not propagate through
-    it (vmapped, XLA CPU's vectorised max drops it), so every caller checks _all_finite apart."""
+    it (vmapped, XLA CPU's vectorised max drops it); the dopri5 error norm, its one caller, checks
+    finiteness apart."""
     leaves = [jnp.max(jnp.abs(x)) for x in jax.tree.leaves(tree)]
     return functools.reduce(jnp.maximum, leaves)
 
 
+def _finite_max_abs(tree) -> jnp.ndarray:
+    """The largest |element| of the float leaves, +inf if any element is NaN or +-inf: a
+    finiteness test and the blow-up size in one reduction (a non-finite element becomes +inf
+    before the max, so the max never meets a NaN it could drop)."""
+    leaves = [jnp.ravel(jnp.where(jnp.isfinite(x), jnp.abs(x), jnp.inf))
+              for x in jax.tree.leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+    return jnp.max(jnp.concatenate(leaves))
+
+
 def health(finite, y, blowup):
-    """A sample's status code after a step to state y: non-finite unless ``finite``, else
-    diverged when some |element of y| > blowup (None: no threshold), else ok."""
+    """A sample's status code after a step to state y: non-finite unless ``finite`` (what else
+    the caller knows to be finite) and every element of y is finite, else diverged when some
+    |element of y| > blowup (None: no threshold), else ok. One reduction over y either way."""
     if blowup is None:
-        return jnp.where(finite, STATUS_OK, STATUS_NONFINITE)
-    return jnp.where(finite, jnp.where(_max_abs(y) <= blowup, STATUS_OK, STATUS_DIVERGED), STATUS_NONFINITE)
+        return jnp.where(finite & _all_finite(y), STATUS_OK, STATUS_NONFINITE)
+    m = _finite_max_abs(y)
+    return jnp.where(finite & (m < jnp.inf), jnp.where(m <= blowup, STATUS_OK, STATUS_DIVERGED), STATUS_NONFINITE)
 
 
 def observe(rate, metrics, ctx, k, t, y, mc, status, stage=None):
@@ -128,7 +140,7 @@ def _make_body(p, ex, setup, *, dt, n_steps, model, law, metrics, blowup, compen
             y_new, comp_new = kahan_add(y, comp, dy)
         else:
             y_new, comp_new = jax.tree.map(jnp.add, y, dy), comp
-        code = health(sig_ok & _all_finite(y_new), y_new, blowup)
+        code = health(sig_ok, y_new, blowup)
         fail_now = active & (code != STATUS_OK)
         status = jnp.where(fail_now, code, status).astype(jnp.int32)
         fstep = jnp.where(fail_now, jnp.where(sig_ok, k + 1, k), fstep).astype(jnp.int32)

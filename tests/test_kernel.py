@@ -127,3 +127,28 @@ def test_finiteness_check_is_per_element():
     # under vmap: one flag per sample
     batch = jnp.array([[1.0, 2.0], [jnp.nan, 0.0], [big, big]], jnp.float32)
     np.testing.assert_array_equal(jax.vmap(kernel._all_finite)(batch), [True, False, True])
+
+
+def test_health_codes_from_one_reduction():
+    """health's single reduction (the largest |element|, +inf for a NaN or inf) gives the three
+    codes as a finiteness check and a blow-up check apart would, vmapped too: a NaN or inf is
+    non-finite, large finite values are diverged (and ok without a threshold)."""
+    from quavjax.mc.status import STATUS_DIVERGED, STATUS_NONFINITE, STATUS_OK
+
+    def code(y, finite=True, blowup=1e6):
+        return int(kernel.health(jnp.bool_(finite), y, blowup))
+
+    y = {"a": jnp.array([1.0, -2.0, 3.0], jnp.float32), "b": jnp.float32(0.5)}
+    assert code(y) == STATUS_OK
+    assert code(y, finite=False) == STATUS_NONFINITE  # what the caller knows wins
+    assert code({**y, "a": y["a"].at[2].set(-2e6)}) == STATUS_DIVERGED
+    assert code({**y, "b": jnp.float32(3e38)}) == STATUS_DIVERGED
+    for bad in (jnp.nan, jnp.inf, -jnp.inf):
+        assert code({**y, "a": y["a"].at[0].set(bad)}) == STATUS_NONFINITE
+        assert code({**y, "b": jnp.float32(bad)}, blowup=None) == STATUS_NONFINITE
+    assert code({**y, "b": jnp.float32(3e38)}, blowup=None) == STATUS_OK
+    # vmapped over a block wider than a vector register, a NaN beside a large value in every lane
+    batch = jnp.tile(jnp.array([[0.0, 1.0], [jnp.nan, 5e6], [5e6, 0.0], [-7.0, 2.0]], jnp.float32), (64, 1))
+    codes = jax.jit(jax.vmap(lambda r: kernel.health(jnp.bool_(True), r, 1e6)))(batch)
+    np.testing.assert_array_equal(np.asarray(codes)[:4], [STATUS_OK, STATUS_NONFINITE, STATUS_DIVERGED, STATUS_OK])
+    np.testing.assert_array_equal(np.asarray(codes).reshape(64, 4), np.tile(np.asarray(codes)[:4], (64, 1)))
