@@ -36,7 +36,7 @@ def angles_route():
 
     saved = plant.IdealAttitude.realise
 
-    def realise(self, U, plant_x, params, att_noise=None):
+    def realise(self, U, plant_x, params, att_noise=None, store=None):
         att, up = plant.shape_command(U, params)
         return plant.body_z(att) * up / params.m, up, att, plant_x
 

@@ -85,14 +85,15 @@ class Full:
     name: ClassVar[str] = "full"
     attitude_states: ClassVar[bool] = True
 
-    def realise(self, U, plant_x, params, att_noise=None):
+    def realise(self, U, plant_x, params, att_noise=None, store=plant._as_is):
         """(accel (3,), thrust (), attitude (3,), d FullState/dt); att_noise: the attitude
-        sensors' noise [on eta1 (3), on Omega (3)] or None."""
-        eta_m = om_m = None
+        sensors' noise [on eta1 (3), on Omega (3)] or None; store: see ``realise``."""
+        eta = euler_of(plant_x.q, store)
+        eta_m, om_m = eta, None
         if att_noise is not None:
-            eta_m, om_m = plant_x.eta + att_noise[:3], plant_x.omega + att_noise[3:]
-        act, dplant = realise(U, plant_x, params, eta_meas=eta_m, omega_meas=om_m)
-        return act.accel_in, act.thrust, plant_x.eta, dplant
+            eta_m, om_m = eta + att_noise[:3], plant_x.omega + att_noise[3:]
+        act, dplant = realise(U, plant_x, params, eta_meas=eta_m, omega_meas=om_m, store=store)
+        return act.accel_in, act.thrust, eta, dplant
 
     def initial(self, U_of, params):
         return init_state(U_of, params)
@@ -235,7 +236,7 @@ def body_z_of(q):
     return jnp.stack([2 * (x * z + w * y), 2 * (y * z - w * x), w * w - x * x - y * y + z * z], axis=-1)
 
 
-def euler_of(q):
+def euler_of(q, store=plant._as_is):
     """[phi, theta, psi] (..., 3): the ZYX Euler angles of R(q_hat) = Rz(psi) Ry(theta) Rx(phi),
     principal branch (phi, psi in [-pi, pi], theta in [-pi/2, pi/2]):
         phi = atan2(R32, R33),  theta = atan2(-R31, sqrt(R32^2 + R33^2)),  psi = atan2(R21, R11).
@@ -243,7 +244,8 @@ def euler_of(q):
     keeps full precision near +-pi/2 where asin's slope is infinite (float32 would lose ~1e-4
     rad there). At theta = +-pi/2 only phi -/+ psi is defined: within rounding of it (|cos(theta)|
     below 4096 eps) the read gives phi = 0 and psi from R12, R22 (which hold psi -/+ phi there),
-    never NaN, also under differentiation."""
+    never NaN, also under differentiation. store: applied to (phi, theta, psi) before they are
+    stacked (see ``realise``)."""
     w, x, y, z = _q(quat_normalise(q))
     r11 = w * w + x * x - y * y - z * z
     r21 = 2 * (x * y + w * z)
@@ -260,6 +262,7 @@ def euler_of(q):
     r12 = 2 * (x * y - w * z)
     r22 = w * w - x * x + y * y - z * z
     psi = trig.arctan2(jnp.where(lock, -r12, r21), jnp.where(lock, r22, r11))
+    phi, theta, psi = store((phi, theta, psi))
     return jnp.stack([phi, theta, psi], axis=-1)
 
 
@@ -394,14 +397,18 @@ def init_state(U_of, params) -> FullState:
     return FullState(q0, omega0, jnp.asarray(params.psi_a0, U0.dtype), eta0, deta_re, _safe_sqrt(w0))
 
 
-def realise(U, xs: FullState, params, *, eta_meas=None, omega_meas=None, basis=None):
+def realise(U, xs: FullState, params, *, eta_meas=None, omega_meas=None, basis=None, store=plant._as_is):
     """One evaluation: (Actuation, d FullState/dt). eta_meas / omega_meas: what the attitude
     controller reads (default: the true Euler angles xs.eta = euler_of(xs.q) and Omega); the
-    Euler triple it uses is the one of that attitude nearest the command (``euler_near``)."""
+    Euler triple it uses is the one of that attitude nearest the command (``euler_near``).
+    store: applied to the Euler read-out's and the attitude command's angles (the closed loop
+    passes integrate.stored: on XLA's CPU backend each angle's arctan2 is then computed once per
+    evaluation in vectorised code; otherwise it was inlined, as scalar code, into each fusion
+    that read it, about six per evaluation). The identity changes no value."""
     basis = attitude_basis() if basis is None else basis
-    eta_m = euler_near(xs.eta if eta_meas is None else eta_meas, xs.cmd)
+    eta_m = euler_near(euler_of(xs.q, store) if eta_meas is None else eta_meas, xs.cmd)
     om_m = xs.omega if omega_meas is None else omega_meas
-    eta_re, u_cmd = plant.shape_command(U, params)
+    eta_re, u_cmd = plant.shape_command(U, params, store)
     wn, zeta = params.cmd_omega, params.cmd_zeta
     cmd_acc = wn * wn * (eta_re - xs.cmd) - 2.0 * zeta * wn * xs.cmd_rate  # command filter
     tau_cmd, dpsi_a, S_a = attitude_control(eta_m, om_m, xs.psi_a, (xs.cmd, xs.cmd_rate, cmd_acc), params, basis)

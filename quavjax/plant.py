@@ -56,17 +56,24 @@ def thrust(U: jnp.ndarray, m) -> jnp.ndarray:
     return m * _safe_norm(U)
 
 
-def attitude_from_U(U: jnp.ndarray, yaw) -> jnp.ndarray:
+def _as_is(tree):
+    return tree
+
+
+def attitude_from_U(U: jnp.ndarray, yaw, store=_as_is) -> jnp.ndarray:
     """[phi, theta, psi] realising U with yaw psi   (4.1) = (5.3)
 
     phi = arcsin((Ux s_psi - Uy c_psi) / ||U||), theta = arctan((Ux c_psi + Uy s_psi) / Uz).
     With arctan (not arctan2) the body z-axis always points up: R e3 u_p / m = U only if Uz > 0.
+    store: applied to (phi, theta) before they are stacked (the closed loop's integrate.stored:
+    computed once, in vectorised code, not again in every fusion that reads them).
     """
     sp, cp = jnp.sin(yaw), jnp.cos(yaw)
     n = _safe_norm(U)
     phi = trig.arcsin(jnp.clip((U[0] * sp - U[1] * cp) / n, -1.0, 1.0))
     uz = jnp.where(jnp.abs(U[2]) < _TINY, _TINY, U[2])
     theta = trig.arctan((U[0] * cp + U[1] * sp) / uz)
+    phi, theta = store((phi, theta))
     return jnp.stack([phi, theta, yaw + 0.0 * phi])
 
 
@@ -77,8 +84,9 @@ class Intermediary:
     name: ClassVar[str] = "intermediary"
     attitude_states: ClassVar[bool] = False
 
-    def realise(self, U, plant_x, params, att_noise=None):
-        """(accel (3,), thrust (), attitude (3,), d plant_x/dt) for a requested U."""
+    def realise(self, U, plant_x, params, att_noise=None, store=_as_is):
+        """(accel (3,), thrust (), attitude (3,), d plant_x/dt) for a requested U (store: unused,
+        the attitude is a signal only here)."""
         return U, thrust(U, params.m), attitude_from_U(U, params.yaw), plant_x
 
 
@@ -90,7 +98,7 @@ class IdealAttitude:
     name: ClassVar[str] = "ideal_attitude"
     attitude_states: ClassVar[bool] = False
 
-    def realise(self, U, plant_x, params, att_noise=None):
+    def realise(self, U, plant_x, params, att_noise=None, store=_as_is):
         att, up = shape_command(U, params)  # the angles: signals only (unused ones are not computed)
         return commanded_body_z(_floored(U, params), params) * up / params.m, up, att, plant_x
 
@@ -99,12 +107,13 @@ def _floored(U, params):
     return U.at[2].set(jnp.maximum(U[2], params.uz_min))  # optional floor on the vertical demand
 
 
-def shape_command(U, params):
+def shape_command(U, params, store=_as_is):
     """(attitude (3,), thrust ()): (4.1) = (5.3) and u_p = m ||U|| (3.3) realising U, with the
     ideal_attitude model's optional shaping (floor uz_min on U_z, limits tilt_max, thrust_max);
-    the full model's attitude and thrust commands too (full.realise, full.init_state)."""
+    the full model's attitude and thrust commands too (full.realise, full.init_state). store: as
+    attitude_from_U's."""
     U = _floored(U, params)
-    att = attitude_from_U(U, params.yaw)
+    att = attitude_from_U(U, params.yaw, store)
     up = thrust(U, params.m)
     up = jnp.minimum(up, params.thrust_max)
     lim = params.tilt_max

@@ -7,6 +7,7 @@ Traced: every leaf of Params, the reference's numbers, the basis centres and wid
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple, Optional
 
@@ -16,6 +17,7 @@ import jax.numpy as jnp
 from . import basis as rbf
 from . import controller, full, plant, theory
 from . import disturbance as dist_mod
+from .integrate import stored
 from .params import Params, check_params
 from .reference import make_reference
 
@@ -113,7 +115,8 @@ def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model, law, s
                                                         attitude=pl.attitude_states, stage=stage)
         err_c = controller.errors(p_m, v_m, ref_t, params)
     U, dadapt, S, nn = lw.control(params, setup.basis, err_c, y.adapt)
-    a_in, up, att, dplant = pl.realise(U, plant_x, params, att_noise)
+    # the attitude models' angles written to memory once per evaluation (integrate.stored)
+    a_in, up, att, dplant = pl.realise(U, plant_x, params, att_noise, store=functools.partial(stored, t))
     dv = plant.accel(y.v, a_in, params)
     if dist is not None and dist.n_gust:
         dv = dv + dist_mod.gust(t, params, dist, stage)  # gusts on top of the constant wind
