@@ -4,9 +4,11 @@ to scalar code.
 Inside the closed loop's large fusions XLA CPU (jaxlib 0.10.2) compiled float32 sin to scalar
 code (the gusts' summing fusion: 4.2-4.7 ns per element, against 0.6-0.7 ns for ``sine`` here) and
 called libm's scalar ``atanf`` per element for (4.1)'s arctan / arcsin (24 calls per 8-wide loop
-iteration in the LLVM IR of one ideal_attitude fusion); measured ad hoc, 2026-12-21. Whether the
-arctan2 polynomial below vectorises in the full model's fusions was not checked (it ran 1.3x
-faster there: README, Speed). Float64 keeps jnp's functions: each function here returns
+iteration in the LLVM IR of one ideal_attitude fusion); measured ad hoc, 2026-12-21. In the full
+model the arctan2 below was then inlined, as scalar code, into (B, 3)-shaped fusions (about six per
+evaluation, each the stack of the three angles); the loop now writes the angles to memory first
+(integrate.stored, see full.realise), and the fusions computing them are (B,)-shaped and
+vectorised (LLVM IR, ad hoc). Float64 keeps jnp's functions: each function here returns
 ``jnp.<name>(x)`` unless its input is float32.
 """
 
