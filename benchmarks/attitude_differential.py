@@ -60,19 +60,14 @@ def with_limits(b, n, seed=0):
                      uz_min=jnp.asarray(np.where(np.arange(n) % 2 == 0, 0.0, -np.inf)))
 
 
-def run(c, n, t_final, dt, which, perturb=None):
-    """The configuration's table with the closed form (which="closed") or the angles ("angles")."""
-    import basis_differential as B
-
-    return B.table_within(c, n, t_final, dt, perturb, within=None if which == "closed" else angles_route,
-                          adjust=with_limits if c.get("limits") else None)
-
-
 def compare(c, n, t_final, dt):
-    """One row (basis_differential.compare), named with "+limits" where the limits are on."""
+    """One row (basis_differential.compare: the closed form against the angles), named with
+    "+limits" where the limits are on."""
+    sys.path.insert(0, HERE)
     import basis_differential as B
 
-    row = B.compare(c, n, t_final, dt, run=run, which=("closed", "angles"), relative_only=())
+    row_of = B.swapped(angles_route, ("closed", "angles"), adjust=lambda c: with_limits if c.get("limits") else None)
+    row = row_of(c, n, t_final, dt)
     if c.get("limits"):
         row["config"] += "+limits"
     return row

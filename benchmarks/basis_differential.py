@@ -87,6 +87,22 @@ def table_within(c, n, t_final, dt, perturb=None, within=None, adjust=None):
         return {k: np.asarray(v) for k, v in r.table.items()}
 
 
+def swapped(within, names, adjust=None):
+    """compare_row(c, n, t_final, dt) of a formula differential: one row scored by ``compare``,
+    whose runs are the configuration's table with quavjax as it is (which = names[0]) and inside
+    the context manager within() that swaps in the reference formula (names[1]). adjust(c): the
+    batch adjustment of that row (``setup``), or None."""
+
+    def run(c, n, t_final, dt, which, perturb=None):
+        return table_within(c, n, t_final, dt, perturb, within=None if which == names[0] else within,
+                            adjust=adjust(c) if adjust is not None else None)
+
+    def compare_row(c, n, t_final, dt):
+        return compare(c, n, t_final, dt, run=run, which=names, relative_only=())
+
+    return compare_row
+
+
 def run(c, n, t_final, dt, which, perturb=None):
     """The configuration's table with the window (which="window") or every centre ("every")."""
     import jax

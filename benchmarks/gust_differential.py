@@ -43,20 +43,11 @@ def definition_gusts():
         dist.prepare, dist.sine = saved
 
 
-def run(c, n, t_final, dt, which, perturb=None):
-    """The configuration's table with the fast path (which="fast") or the definition ("definition")."""
-    import basis_differential as B
-
-    return B.table_within(c, n, t_final, dt, perturb, within=None if which == "fast" else definition_gusts)
-
-
 def main(argv=None):
     sys.path.insert(0, HERE)
     import basis_differential as B
 
-    def compare(c, n, t_final, dt):
-        return B.compare(c, n, t_final, dt, run=run, which=("fast", "definition"), relative_only=())
-
+    compare = B.swapped(definition_gusts, ("fast", "definition"))
     return B.cli(argv, __doc__, lambda configs: [c for c in configs if c["disturbance"] == "gusts"], compare,
                  what="configurations with gusts")
 

@@ -37,20 +37,11 @@ def not_stored():
         sim.stored = saved
 
 
-def run(c, n, t_final, dt, which, perturb=None):
-    """The configuration's table with the angles stored (which="stored") or not ("inline")."""
-    import basis_differential as B
-
-    return B.table_within(c, n, t_final, dt, perturb, within=None if which == "stored" else not_stored)
-
-
 def main(argv=None):
     sys.path.insert(0, HERE)
     import basis_differential as B
 
-    def compare(c, n, t_final, dt):
-        return B.compare(c, n, t_final, dt, run=run, which=("stored", "inline"), relative_only=())
-
+    compare = B.swapped(not_stored, ("stored", "inline"))
     return B.cli(argv, __doc__, lambda configs: [c for c in configs if c["model"] == "full"], compare,
                  what="full-model configurations")
 

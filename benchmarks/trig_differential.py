@@ -42,20 +42,11 @@ def xla_inverse_trig():
         trig.arctan2, trig.arctan, trig.arcsin = saved
 
 
-def run(c, n, t_final, dt, which, perturb=None):
-    """The configuration's table with quavjax.trig (which="trig") or jnp's functions ("xla")."""
-    import basis_differential as B
-
-    return B.table_within(c, n, t_final, dt, perturb, within=None if which == "trig" else xla_inverse_trig)
-
-
 def main(argv=None):
     sys.path.insert(0, HERE)
     import basis_differential as B
 
-    def compare(c, n, t_final, dt):
-        return B.compare(c, n, t_final, dt, run=run, which=("trig", "xla"), relative_only=())
-
+    compare = B.swapped(xla_inverse_trig, ("trig", "xla"))
     return B.cli(argv, __doc__, lambda configs: [c for c in configs if c["model"] == "full" and c["dtype"] == "float32"],
                  compare, what="float32 full-model configurations")
 
