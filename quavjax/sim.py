@@ -115,7 +115,7 @@ def signals_and_rate(t, y: State, params: Params, setup: Setup, *, model, law, s
                                                         attitude=pl.attitude_states, stage=stage)
         err_c = controller.errors(p_m, v_m, ref_t, params)
     U, dadapt, S, nn = lw.control(params, setup.basis, err_c, y.adapt)
-    # the attitude models' angles written to memory once per evaluation (integrate.stored)
+    # the full model's angles written to memory once per evaluation (integrate.stored; other plants ignore it)
     a_in, up, att, dplant = pl.realise(U, plant_x, params, att_noise, store=functools.partial(stored, t))
     dv = plant.accel(y.v, a_in, params)
     if dist is not None and dist.n_gust:
