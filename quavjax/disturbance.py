@@ -62,6 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import trig
+from .integrate import stored
 
 N_GUST = 8  # sinusoids per axis
 _U_MAX = 0.95  # frequency quantile cap: w <= 19 gust_omega
@@ -458,7 +459,10 @@ def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
             g0 = _sum_last(S0)
         else:  # the previous step's values at t_{k-1} + dt
             S0, g0 = gust_in
-        S1 = _sinusoids(A, w, phi, t + dt)
+        # written to memory once (integrate.stored): in a scan unrolled k times the first k - 1 steps'
+        # sinusoids are no loop output, and XLA CPU inlined their sines into every (B, 3) fusion reading
+        # them, in scalar code (RK4(unroll=2) with gusts ran 7x slower; at unroll=1 no fusion changes)
+        S1 = stored(t, _sinusoids(A, w, phi, t + dt))
         gust_rows = (g0, _sum_last((S0 + S1) * half_angle), _sum_last(S1))
         gust_out = (S1,)
     if prep.noise:

@@ -22,8 +22,8 @@ def _axpy(a, x, y):
 
 def stored(t, tree):
     """tree, written to memory once, on the CPU: a stage rate of an explicit Runge-Kutta step,
-    or the full model's attitude angles in each evaluation (sim.signals_and_rate passes it to the
-    plant).
+    the full model's attitude angles in each evaluation (sim.signals_and_rate passes it to the
+    plant), or each step's gust sinusoids (disturbance._frame).
 
     XLA's CPU fusion copies cheap elementwise producers into every fusion that reads them, so
     the stage states y + c dt k, and a rate that is cheap in them (the Pade sensor's, the
