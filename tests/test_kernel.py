@@ -86,6 +86,37 @@ def test_the_scan_unroll_changes_no_bit(model, unrolls):
             np.testing.assert_array_equal(res1.table[c], res.table[c], err_msg=c)
 
 
+@pytest.mark.parametrize("dist", ["gusts", "noise"])
+def test_the_scan_unroll_keeps_disturbed_loops_to_rounding(dist):
+    """RK4(unroll=2) with gusts gives the same bits (each step's sinusoids are stored, as at
+    unroll=1); with sensor noise XLA reassociates the fused sums (S's window, the squared norms)
+    differently, so its bits may differ, nothing else: every step must still get its own
+    disturbance frame (a frame off by a step moves e1 by far more than rounding)."""
+    import quavjax as q
+
+    b = _batch(16, seed=5)
+    n = 16
+    if dist == "gusts":
+        b = b.replace(gust_std=jnp.full((n, 3), 1.5), gust_omega=jnp.full(n, 3.0),
+                      dist_seed=jnp.arange(n, dtype=jnp.result_type(float)))
+    else:
+        b = b.replace(noise_p=jnp.full((n, 3), 0.02), noise_v=jnp.full((n, 3), 0.05), noise_period=jnp.full(n, 0.03),
+                      dist_seed=jnp.arange(n, dtype=jnp.result_type(float)))
+    kw = dict(t_final=T, progress=False, devices=1, block_size=8, metrics=["final_e1", "max_e1", "rms_e1"])
+    one = mc.simulate_batch(b, solver=q.RK4(dt=DT), **kw).table
+    two = mc.simulate_batch(b, solver=q.RK4(dt=DT, unroll=2), **kw).table
+    undisturbed = mc.simulate_batch(b.replace(gust_std=jnp.zeros((n, 3)), noise_p=jnp.zeros((n, 3)),
+                                              noise_v=jnp.zeros((n, 3))), solver=q.RK4(dt=DT), **kw).table
+    np.testing.assert_array_equal(one["status"], two["status"])
+    for c in ("final_e1", "max_e1", "rms_e1"):
+        if dist == "gusts":
+            np.testing.assert_array_equal(two[c], one[c], err_msg=c)
+        else:
+            np.testing.assert_allclose(two[c], one[c], rtol=1e-5, err_msg=c)
+    # the disturbance is felt (so the comparison above tests it): far beyond that tolerance
+    assert np.max(np.abs(one["final_e1"] / undisturbed["final_e1"] - 1)) > 1e-3
+
+
 def test_objective_is_the_tables_columns():
     """The objective (one Metric of the kernel) and the table's metrics of the same names: the
     same loop, so they agree to the rounding of differently fused reductions."""
