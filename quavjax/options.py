@@ -92,11 +92,10 @@ class RK4:
     compensated: Kahan-compensated state update (useful in float32 with a small dt).
     unroll: the lax.scan unroll factor (the loop body holds that many steps). It changes no
     arithmetic of a step, but XLA fuses the unrolled body anew: the loops without sensor noise
-    gave the same bits (unroll 2: the 10 such rows of benchmarks/unroll_differential.py; 2, 3 and
-    4 in tests/test_kernel.py);
-    with sensor noise XLA reassociates the fused sums (S's window, the metrics' squared norms)
-    differently, so the answers agree to rounding. Compiles longer; what it gains: the README's
-    Speed section.
+    gave the same bits (unroll 2: the 10 such rows of benchmarks/unroll_differential.py; 2, 3
+    and 4 in tests/test_kernel.py); with sensor noise XLA reassociates the fused sums (S's
+    window, the metrics' squared norms) differently, so the answers agree to rounding. It
+    compiles longer; what it gains: the README's Speed section.
     """
 
     dt: float = 1e-3
