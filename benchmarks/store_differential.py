@@ -13,12 +13,13 @@ without the store: no answer may change beyond rounding. Two sites (--site):
     python benchmarks/store_differential.py --only dopri5 --json out.json
 
 The store is the identity on every value (a conditional whose taken branch returns its operand);
-what it changes is XLA's fusion on the CPU (each arctan2 computed once, in vectorised code, not
-inlined into every fusion that reads it), and so, possibly, the rounding of the code around it.
-The other models pass it to nothing the rate reads (the intermediary and ideal_attitude models'
-angles are signals only), so their rows are not run. Batches, tolerances and rounding envelope as
-benchmarks/differential.py's, scored by basis_differential.compare, both runs in this one process
-(the reference run gives the plant the identity instead).
+what it changes is XLA's fusion on the CPU (each arctan2, or each step's sines, computed once, in
+vectorised code, not inlined into every fusion that reads it), and so, possibly, the rounding of
+the code around it. The other models pass the plant's store to nothing the rate reads (the
+intermediary and ideal_attitude models' angles are signals only), so their rows are not run for
+that site. Batches, tolerances and rounding envelope as benchmarks/differential.py's, scored by
+basis_differential.compare, both runs in this one process (the reference run gets the identity
+at the site instead).
 """
 
 from __future__ import annotations

@@ -24,8 +24,6 @@ import sys
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 CASES = ("nominal", "gusts", "noise", "delay", "ideal_attitude", "full")
-MODEL_CASES = {"ideal_attitude": dict(model="ideal_attitude"),
-               "full": dict(model="full", reference={"kind": "hover", "point": [0.0, 0.0, 1.0]})}
 
 
 def main(argv=None):
@@ -50,6 +48,7 @@ def main(argv=None):
     import quavjax as q
     import _rounds
     from disturbed_speed import batches
+    from fusion_time import MODEL_CASES  # the attitude models on the nominal batch, as fusion_time runs them
 
     bs = batches(ns.n)
     kw = dict(t_final=ns.steps * 1e-3, progress=False)

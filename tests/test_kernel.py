@@ -94,8 +94,8 @@ def test_the_scan_unroll_keeps_disturbed_loops_to_rounding(dist):
     disturbance frame (a frame off by a step moves e1 by far more than rounding)."""
     import quavjax as q
 
-    b = _batch(16, seed=5)
     n = 16
+    b = _batch(n, seed=5)
     if dist == "gusts":
         b = b.replace(gust_std=jnp.full((n, 3), 1.5), gust_omega=jnp.full(n, 3.0),
                       dist_seed=jnp.arange(n, dtype=jnp.result_type(float)))
