@@ -95,10 +95,11 @@ jax.tree_util.register_dataclass(Spec, data_fields=[], meta_fields=["n_gust", "n
 
 
 class Sensor(NamedTuple):
-    """Delay states of the p, v measurement channels (sim.State.inner.sensor)."""
+    """Delay states of the p, v measurement channels (sim.State.inner.sensor), each a pair
+    (p channels (3,), v channels (3,))."""
 
-    x: jnp.ndarray  # (6,)
-    dx: jnp.ndarray  # (6,)
+    x: tuple  # ((3,), (3,))
+    dx: tuple  # ((3,), (3,))
 
 
 def _arr(params, name):
@@ -276,8 +277,7 @@ def unit_noise(t, params, channels: int = 12):
 
 
 def init_sensor(params) -> Sensor:
-    u = jnp.concatenate([params.p0, params.v0])
-    return Sensor(u, jnp.zeros_like(u))
+    return Sensor((params.p0, params.v0), (jnp.zeros_like(params.p0), jnp.zeros_like(params.v0)))
 
 
 def _pade_gains(delay):
@@ -289,10 +289,12 @@ def _pade_gains(delay):
 
 def _pade(u, s: Sensor, delay, gains=None):
     """(delayed measurement y, d Sensor/dt) of the (2,2) Pade delay; y = u when delay = 0.
+    u, y: pairs (p (3,), v (3,)), kept apart (as Sensor's states): concatenated to (6,) and
+    sliced back, the delayed loop ran 1.2x slower on XLA CPU (ad-hoc A/B, 2026-12-21).
     gains: _pade_gains(delay) when the caller has them (computed once per run)."""
     a, b = _pade_gains(delay) if gains is None else gains
-    ddx = a * (u - s.x) - b * s.dx
-    y = jnp.where(delay > 0, u - delay * s.dx, u)
+    ddx = tuple(a * (ui - xi) - b * dxi for ui, xi, dxi in zip(u, s.x, s.dx))
+    y = tuple(jnp.where(delay > 0, ui - delay * dxi, ui) for ui, dxi in zip(u, s.dx))
     return y, Sensor(s.dx, ddx)
 
 
@@ -305,8 +307,7 @@ def measure(t, p, v, sensor, params, spec: Spec, *, attitude: bool = False, stag
     dsensor = sensor
     if spec.delay:
         gains = None if stage is None else stage.pade
-        y, dsensor = _pade(jnp.concatenate([p, v]), sensor, params.delay, gains)
-        p, v = y[:3], y[3:]
+        (p, v), dsensor = _pade((p, v), sensor, params.delay, gains)
     att_noise = None
     if spec.noise:
         n_p, n_v, n_att = _scaled_noise(unit_noise(t, params, 12 if attitude else 6), params) if stage is None \

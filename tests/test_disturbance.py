@@ -125,17 +125,19 @@ def test_pade_delay_tracks_a_delayed_sine():
         tau, w = 0.05, 2.0
         pa = q.paper_params().replace(p0=np.zeros(3), v0=np.array([w, 0.0, 0.0]), delay=np.asarray(tau)).as_arrays()
 
-        def f(t, s):
-            u = jnp.concatenate([jnp.sin(w * t) * jnp.ones(3), w * jnp.cos(w * t) * jnp.ones(3)])
-            return D._pade(u, s, pa.delay)[1]
+        def u_of(t):  # (p, v) = (sin w t, w cos w t) on every axis
+            return jnp.sin(w * t) * jnp.ones(3), w * jnp.cos(w * t) * jnp.ones(3)
 
-        s = D.Sensor(jnp.concatenate([jnp.zeros(3), w * jnp.ones(3)]), jnp.zeros(6))
+        def f(t, s):
+            return D._pade(u_of(t), s, pa.delay)[1]
+
+        s = D.Sensor((jnp.zeros(3), w * jnp.ones(3)), (jnp.zeros(3), jnp.zeros(3)))
         s = integrate.integrate(f, s, dt=1e-3, n_steps=5000)
         t = 5.0
-        u = jnp.concatenate([jnp.sin(w * t) * jnp.ones(3), w * jnp.cos(w * t) * jnp.ones(3)])
-        y = np.asarray(D._pade(u, s, pa.delay)[0])
-        np.testing.assert_allclose(y[0], np.sin(w * (t - tau)), atol=1e-5)  # (w tau)^5 / 7200-ish phase error
-        assert abs(y[0] - np.sin(w * t)) > 0.05  # and it is a real delay
+        y_p, y_v = (np.asarray(y) for y in D._pade(u_of(t), s, pa.delay)[0])
+        np.testing.assert_allclose(y_p, np.sin(w * (t - tau)), atol=1e-5)  # (w tau)^5 / 7200-ish phase error
+        np.testing.assert_allclose(y_v, w * np.cos(w * (t - tau)), atol=1e-5)
+        assert abs(y_p[0] - np.sin(w * t)) > 0.05  # and it is a real delay
 
 
 def test_validation():
@@ -370,3 +372,19 @@ def test_gust_differential_passes_the_fast_path_and_catches_a_wrong_sine():
         r = subprocess.run([sys.executable, "-c", code % (bench, c0)], capture_output=True, text=True, timeout=300)
         assert r.returncode == rc, (c0, r.stdout[-1500:], r.stderr[-1500:])
         assert "1 configurations with gusts" in r.stdout
+
+
+def test_sensor_differential_pairs_against_the_concatenated_layout():
+    """benchmarks/sensor_differential.py on one row: the delay sensor kept as (p, v) pairs gives
+    the table of the same equations on one concatenated (6,) vector (within rounding; this row
+    was bitwise equal when the layout changed). In a subprocess (no compiled program shared)."""
+    import pathlib
+    import subprocess
+    import sys
+
+    bench = str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks")
+    row = "intermediary-scalar-rk4_compensated-delay-float32"
+    code = f"import sys; sys.path.insert(0, {bench!r}); import sensor_differential as S; sys.exit(S.main(['--only', {row!r}]))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, (r.stdout[-1500:], r.stderr[-1500:])
+    assert "1 configurations with a measurement delay" in r.stdout and "0 with unexplained" in r.stdout
