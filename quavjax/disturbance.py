@@ -290,7 +290,7 @@ def _pade_gains(delay):
 def _pade(u, s: Sensor, delay, gains=None):
     """(delayed measurement y, d Sensor/dt) of the (2,2) Pade delay; y = u when delay = 0.
     u, y: pairs (p (3,), v (3,)), kept apart (as Sensor's states): concatenated to (6,) and
-    sliced back, the delayed loop ran 1.2x slower on XLA CPU (ad-hoc A/B, 2026-12-21).
+    sliced back, the delayed loop ran 1.1-1.2x slower on XLA CPU (ad-hoc A/B, 2026-12-21).
     gains: _pade_gains(delay) when the caller has them (computed once per run)."""
     a, b = _pade_gains(delay) if gains is None else gains
     ddx = tuple(a * (ui - xi) - b * dxi for ui, xi, dxi in zip(u, s.x, s.dx))
