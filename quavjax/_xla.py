@@ -5,10 +5,17 @@ What quavjax sets, and only before JAX starts its backend (``configure``, called
 
 - XLA's new CPU fusion ("ynn") off, ``XLA_FLAGS=--xla_cpu_experimental_ynn_fusion_type=``:
   the closed-loop kernel runs 2-3x faster without it (jax 0.10.2, this project's machines);
+- XLA's tiling propagation on, ``--xla_cpu_experimental_enable_tiling_propagation=true``, with
+  jaxlib 0.10.2 only (``TILING_JAXLIB``: an XLA flag the running jaxlib does not register
+  aborts the process, and this one is experimental): the sensor-noise loop runs 1.25x faster
+  with it. XLA CPU compiles a fusion of one elementwise op on a (B, 3) array row by row (a
+  <3 x float> load, a stack temporary and a memcpy per row: ~11 us for a (1024, 3) add against
+  ~1 us for (3, 1024), ``benchmarks/layout_cost.py``), and the noisy loop has four of them per
+  step (the position plus its noise at each RK4 stage); the flag makes that add 4-5x faster;
 - one host CPU device per core (JAX's own option ``jax_num_cpu_devices``), so the sample
   axis of ``simulate_batch`` is split over the cores.
 
-Both are checked by the differential harness (``benchmarks/differential.py``, run small by
+All are checked by the differential harness (``benchmarks/differential.py``, run small by
 ``tests/test_xla_settings.py`` on every CI run). On the CI subset (N = 64) every table is the same
 bit for bit with and without them. At N = 256 ynn fusion rounds differently, and knife-edge
 samples (mostly the full model with delay or sensor noise) move with it as they move under a
@@ -38,6 +45,8 @@ import sys
 import warnings
 
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
+TILING = "--xla_cpu_experimental_enable_tiling_propagation=true"
+TILING_JAXLIB = ("0.10.2",)  # the jaxlib versions TILING was checked on (benchmarks/differential.py)
 WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"  # never set: see the module docstring
 DEVICE_COUNT = "--xla_force_host_platform_device_count"
 MAX_AUTO_DEVICES = 8
@@ -59,6 +68,21 @@ def backend_started() -> bool:
         return True
 
 
+def _jaxlib_version() -> str:
+    """The installed jaxlib's version, without importing JAX ("" if unknown)."""
+    try:
+        from importlib.metadata import version
+
+        return version("jaxlib")
+    except Exception:  # noqa: BLE001
+        return ""
+
+
+def xla_flags() -> list[str]:
+    """The XLA_FLAGS quavjax adds (where the user's XLA_FLAGS do not name the same option)."""
+    return [YNN_OFF] + ([TILING] if _jaxlib_version() in TILING_JAXLIB else [])
+
+
 def cores() -> int:
     """CPU cores available to this process."""
     try:
@@ -78,12 +102,14 @@ def _user_device_count() -> bool:
     return False
 
 
-def configure(host_devices: int | str | None = "auto", ynn_off: bool = True) -> bool:
+def configure(host_devices: int | str | None = "auto", fast_flags: bool = True) -> bool:
     """Apply quavjax's CPU settings if JAX has not started; returns True if it changed something.
 
     host_devices: "auto" = one CPU device per core (at most 8), an int >= 1, or None (leave the
-    device count alone). ynn_off: turn XLA's ynn fusion off (unless XLA_FLAGS already names it).
-    Safe to call more than once before the backend starts (the last call's device count wins).
+    device count alone). fast_flags: add quavjax's XLA flags (``xla_flags()``: ynn fusion off,
+    tiling propagation on), each unless XLA_FLAGS already names its option; False takes back
+    what an earlier call added. Safe to call more than once before the backend starts (the last
+    call wins).
     """
     if host_devices is not None and host_devices != "auto" and (
             isinstance(host_devices, bool) or not isinstance(host_devices, int) or host_devices < 1):
@@ -96,14 +122,18 @@ def configure(host_devices: int | str | None = "auto", ynn_off: bool = True) -> 
             _state.update(applied=False, why="a JAX backend was already running")
         return False
     changed = False
-    flags = os.environ.get("XLA_FLAGS", "")
-    if ynn_off and "ynn_fusion_type" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + YNN_OFF).strip()
-        _state["added_ynn"] = changed = True
-    elif not ynn_off and _state.get("added_ynn"):  # undo only what quavjax added itself
-        os.environ["XLA_FLAGS"] = " ".join(f for f in flags.split() if f != YNN_OFF)
-        _state["added_ynn"] = False
-        changed = True
+    added = _state.setdefault("added", [])
+    for flag in xla_flags():
+        flags = os.environ.get("XLA_FLAGS", "")
+        option = flag.split("=")[0]
+        if fast_flags and option not in flags:
+            os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
+            added.append(flag)
+            changed = True
+        elif not fast_flags and flag in added:  # undo only what quavjax added itself
+            os.environ["XLA_FLAGS"] = " ".join(f for f in flags.split() if f != flag)
+            added.remove(flag)
+            changed = True
     if not _user_device_count():
         import jax
 
@@ -124,8 +154,11 @@ def lost_settings() -> list[str]:
     if jax.default_backend() != "cpu":
         return []
     out = []
-    if "ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "ynn_fusion_type" not in flags:
         out.append("XLA's ynn fusion is on (2-3x slower closed loops)")
+    if TILING in xla_flags() and "tiling_propagation" not in flags:
+        out.append("XLA's tiling propagation is off (1.25x slower sensor-noise loops)")
     n, want = jax.local_device_count(), max(1, min(MAX_AUTO_DEVICES, cores()))
     if n < want and not _user_device_count():
         out.append(f"{n} CPU device for {want} cores (the batch runs on {n} core)")
@@ -144,7 +177,7 @@ def warn_if_unconfigured() -> None:
         warnings.warn(
             "quavjax: JAX started before quavjax could set its CPU settings, so " + "; ".join(lost) + ". "
             "Import quavjax before running any JAX computation, or start Python with "
-            f"XLA_FLAGS='{YNN_OFF}' JAX_NUM_CPU_DEVICES={want}.",
+            f"XLA_FLAGS='{' '.join(xla_flags())}' JAX_NUM_CPU_DEVICES={want}.",
             RuntimeWarning, stacklevel=3,
         )
 

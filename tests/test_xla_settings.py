@@ -71,18 +71,31 @@ def test_import_applies_the_settings_and_the_user_wins():
     code = ("import quavjax, jax, os; from quavjax import _xla; "
             "print(os.environ.get('XLA_FLAGS', ''), '|', jax.device_count(), '|', _xla.cores())")
     flags, n, cores = (x.strip() for x in _py(code).stdout.strip().splitlines()[-1].split("|"))
-    assert _xla.YNN_OFF in flags.split() and _xla.WIDE_VECTORS not in flags
+    assert flags.split() == _xla.xla_flags() and _xla.YNN_OFF in flags.split() and _xla.WIDE_VECTORS not in flags
+    assert (_xla.TILING in flags.split()) == (_xla._jaxlib_version() in _xla.TILING_JAXLIB)
     assert int(n) == max(1, min(_xla.MAX_AUTO_DEVICES, int(cores)))
     # the user's own choices are kept: their device count, their XLA_FLAGS, or everything off
     assert _py(code, JAX_NUM_CPU_DEVICES="1").stdout.split("|")[1].strip() == "1"
-    mine = "--xla_force_host_platform_device_count=3"  # their device count stays; ynn off is added
+    mine = "--xla_force_host_platform_device_count=3"  # their device count stays; quavjax's flags are added
     out = _py(code, XLA_FLAGS=mine).stdout.strip().splitlines()[-1].split("|")
-    assert out[0].strip() == mine + " " + _xla.YNN_OFF and out[1].strip() == "3"
-    mine = "--xla_cpu_experimental_ynn_fusion_type=invalid"  # a flag of theirs naming ynn: left alone
-    out = _py(code.replace("jax.device_count()", "0"), XLA_FLAGS=mine).stdout.strip().splitlines()[-1].split("|")
-    assert out[0].strip() == mine
+    assert out[0].strip() == " ".join([mine] + _xla.xla_flags()) and out[1].strip() == "3"
+    for mine, option in (("--xla_cpu_experimental_ynn_fusion_type=invalid", "ynn_fusion_type"),
+                         ("--xla_cpu_experimental_enable_tiling_propagation=false", "tiling_propagation")):
+        # a flag of theirs naming one of quavjax's options: left alone, the others added
+        out = _py(code.replace("jax.device_count()", "0"), XLA_FLAGS=mine).stdout.strip().splitlines()[-1].split("|")
+        assert out[0].strip() == " ".join([mine] + [f for f in _xla.xla_flags() if option not in f])
     out = _py(code, QUAVJAX_XLA="0").stdout.strip().splitlines()[-1].split("|")
     assert out[0].strip() == "" and out[1].strip() == "1"
+
+
+def test_configure_takes_back_only_the_flags_it_added():
+    code = ("import os, quavjax; from quavjax import _xla; a = os.environ.get('XLA_FLAGS', ''); "
+            "_xla.configure(fast_flags=False); print(a, '|', os.environ.get('XLA_FLAGS', ''))")
+    added, after = (x.strip() for x in _py(code).stdout.strip().splitlines()[-1].split("|"))
+    assert added.split() == _xla.xla_flags() and after == ""
+    mine = "--xla_cpu_experimental_ynn_fusion_type=invalid"
+    added, after = (x.strip() for x in _py(code, XLA_FLAGS=mine).stdout.strip().splitlines()[-1].split("|"))
+    assert added.split()[0] == mine and after == mine
 
 
 def test_command_line_chooses_what_the_api_chooses():

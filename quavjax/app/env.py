@@ -51,12 +51,12 @@ def configure(jax_cfg: dict, precision: str) -> dict:
     n = jax_cfg.get("host_device_count")
     extra = (jax_cfg.get("xla_flags") or "").strip()
     if not started:
-        # quavjax._xla's CPU settings (ynn fusion off; a CPU device per core unless
+        # quavjax._xla's CPU settings (its XLA flags; a CPU device per core unless
         # jax.host_device_count says otherwise); they change no answer (benchmarks/differential.py)
         from quavjax import _xla
 
         fast = jax_cfg.get("fast_cpu_flags", True)
-        _xla.configure(host_devices=int(n) if n else ("auto" if fast else None), ynn_off=fast)
+        _xla.configure(host_devices=int(n) if n else ("auto" if fast else None), fast_flags=fast)
         if extra:
             os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + extra).strip()
 
