@@ -11,7 +11,9 @@ What quavjax sets, and only before JAX starts its backend (``configure``, called
   with it. XLA CPU compiles a fusion of one elementwise op on a (B, 3) array row by row (a
   <3 x float> load, a stack temporary and a memcpy per row: ~11 us for a (1024, 3) add against
   ~1 us for (3, 1024), ``benchmarks/layout_cost.py``), and the noisy loop has four of them per
-  step (the position plus its noise at each RK4 stage); the flag makes that add 4-5x faster;
+  step (the position plus its noise at each RK4 stage); the flag makes that add 3-5x faster
+  (it makes a lone op on a (3, B) or flat array slower, 0.78 -> 2.9 us, but the loops have few:
+  every user path of ``benchmarks/revisions.py`` stayed within its spread);
 - one host CPU device per core (JAX's own option ``jax_num_cpu_devices``), so the sample
   axis of ``simulate_batch`` is split over the cores.
 
