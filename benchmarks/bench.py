@@ -50,7 +50,7 @@ MIN_FLOPS_PER_SS, EXP_PER_SS = 650.0, 64.0
 # --------------------------------------------------------------------------- worker helpers
 
 
-def _setup_worker(dtype, devices, ynn_off=True):
+def _setup_worker(dtype, devices, fast_flags=True):
     """XLA flags before JAX starts, then x64 if asked. Returns the jax module."""
     sys.path.insert(0, ROOT)
     sys.path.insert(0, HERE)
@@ -58,7 +58,7 @@ def _setup_worker(dtype, devices, ynn_off=True):
     if "XLA_FLAGS" not in os.environ:
         from quavjax import _xla
 
-        _xla.configure(host_devices=devices, ynn_off=ynn_off)
+        _xla.configure(host_devices=devices, fast_flags=fast_flags)
     import jax
 
     if dtype == "float64":
@@ -145,7 +145,7 @@ def _blocked_kernel_fn(jax, steps, dt, unroll, n, n_dev, cap=2048):
 
 
 def w_kernel(a):
-    jax = _setup_worker(a["dtype"], a["devices"], a.get("ynn_off", True))
+    jax = _setup_worker(a["dtype"], a["devices"], a.get("fast_flags", True))
     import workload
 
     from quavjax import sim
@@ -618,7 +618,7 @@ def main(argv=None):
         ("kernel", dict(dtype="float32", n=big, steps=steps, devices=1, reps=1, label="1 device")),
         ("kernel", dict(dtype="float32", n=big, steps=steps, devices=2, reps=1, unblocked=True,
                         label="unblocked: one vmap(scan) over the device's whole share")),
-        ("kernel", dict(dtype="float32", n=10000, steps=steps, devices=1, reps=1, ynn_off=False,
+        ("kernel", dict(dtype="float32", n=10000, steps=steps, devices=1, reps=1, fast_flags=False,
                         label="1 device, default XLA flags")),
         ("batch", dict(dtype="float32", n=big, steps=bsteps, devices=2, reps=1)),
         ("batch", dict(dtype="float64", n=big, steps=bsteps, devices=2, reps=1)),

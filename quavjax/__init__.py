@@ -11,7 +11,7 @@ per core) if no JAX backend exists yet and the user has not set them; ``QUAVJAX_
 
 from . import _xla
 
-_xla.configure()  # quavjax's CPU settings (ynn fusion off, a device per core) if JAX has not started
+_xla.configure()  # quavjax's CPU settings (its XLA flags, a device per core) if JAX has not started
 
 from . import stats  # noqa: E402
 from .basis import Basis, grid_basis, make_basis, paper_basis  # noqa: E402
