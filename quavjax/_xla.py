@@ -9,10 +9,10 @@ What quavjax sets, and only before JAX starts its backend (``configure``, called
   jaxlib 0.10.2 only (``TILING_JAXLIB``: an XLA flag the running jaxlib does not register
   aborts the process, and this one is experimental): the sensor-noise loop runs 1.25x faster
   with it. XLA CPU compiles a fusion of one elementwise op on a (B, 3) array row by row (a
-  <3 x float> load, a stack temporary and a memcpy per row: ~11 us for a (1024, 3) add against
-  ~1 us for (3, 1024), ``benchmarks/layout_cost.py``), and the noisy loop has four of them per
-  step (the position plus its noise at each RK4 stage); the flag makes that add 3-5x faster
-  (it makes a lone op on a (3, B) or flat array slower, 0.78 -> 2.9 us, but the loops have few:
+  <3 x float> load, a stack temporary and a memcpy per row: two such ops ~11 us on (1024, 3)
+  against ~0.8 us on (3, 1024), ``benchmarks/layout_cost.py``), and the noisy loop has four of
+  them per step (the position plus its noise at each RK4 stage); the flag makes them 3-5x faster
+  (it makes lone ops on (3, B) or flat arrays slower, 0.78 -> 2.5-2.9 us, but the loops have few:
   every user path of ``benchmarks/revisions.py`` stayed within its spread);
 - one host CPU device per core (JAX's own option ``jax_num_cpu_devices``), so the sample
   axis of ``simulate_batch`` is split over the cores.
@@ -49,6 +49,8 @@ import warnings
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 TILING = "--xla_cpu_experimental_enable_tiling_propagation=true"
 TILING_JAXLIB = ("0.10.2",)  # the jaxlib versions TILING was checked on (benchmarks/differential.py)
+LOST = {YNN_OFF: "XLA's ynn fusion is on (2-3x slower closed loops)",  # what missing each flag costs
+        TILING: "XLA's tiling propagation is off (1.25x slower sensor-noise loops)"}
 WIDE_VECTORS = "--xla_cpu_prefer_vector_width=512"  # never set: see the module docstring
 DEVICE_COUNT = "--xla_force_host_platform_device_count"
 MAX_AUTO_DEVICES = 8
@@ -83,6 +85,11 @@ def _jaxlib_version() -> str:
 def xla_flags() -> list[str]:
     """The XLA_FLAGS quavjax adds (where the user's XLA_FLAGS do not name the same option)."""
     return [YNN_OFF] + ([TILING] if _jaxlib_version() in TILING_JAXLIB else [])
+
+
+def _option(flag: str) -> str:
+    """The option a flag sets ("--xla_x=1" -> "--xla_x"): XLA_FLAGS naming it keep the user's value."""
+    return flag.split("=")[0]
 
 
 def cores() -> int:
@@ -127,8 +134,7 @@ def configure(host_devices: int | str | None = "auto", fast_flags: bool = True) 
     added = _state.setdefault("added", [])
     for flag in xla_flags():
         flags = os.environ.get("XLA_FLAGS", "")
-        option = flag.split("=")[0]
-        if fast_flags and option not in flags:
+        if fast_flags and _option(flag) not in flags:
             os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
             added.append(flag)
             changed = True
@@ -157,10 +163,7 @@ def lost_settings() -> list[str]:
         return []
     out = []
     flags = os.environ.get("XLA_FLAGS", "")
-    if "ynn_fusion_type" not in flags:
-        out.append("XLA's ynn fusion is on (2-3x slower closed loops)")
-    if TILING in xla_flags() and "tiling_propagation" not in flags:
-        out.append("XLA's tiling propagation is off (1.25x slower sensor-noise loops)")
+    out += [LOST[flag] for flag in xla_flags() if _option(flag) not in flags]
     n, want = jax.local_device_count(), max(1, min(MAX_AUTO_DEVICES, cores()))
     if n < want and not _user_device_count():
         out.append(f"{n} CPU device for {want} cores (the batch runs on {n} core)")
