@@ -340,11 +340,14 @@ def _scaled_noise(z, params):
 # block layout.
 #
 # Gusts: each step evaluates every sinusoid once, S_i(t_k + dt) = A_i sin(w_i (t_k + dt) + phi_i)
-# (``_sinusoids``, as ``gust`` does), and carries them to the next step, whose t_k values they
-# are. The value at t_k + dt/2 comes from the half-angle identity
+# (``_sinusoids``, as ``gust`` does). The value at t_k + dt/2 comes from the half-angle identity
 #     sin(theta) + sin(theta + 2 delta) = 2 cos(delta) sin(theta + delta),  delta = w dt / 2,
-# as (S_i(t_k) + S_i(t_k + dt)) / (2 cos(delta_i)), the factor computed once per run: exact in
-# real arithmetic, and off the definition by a few u A_i in floating point (u the unit roundoff),
+# as H(t_k) + H(t_k + dt), H(t) = sum_i S_i(t) / (2 cos(delta_i)) per axis, the factor computed
+# once per run; each step sums its S_i twice (the gust, and H: _gust_sums) and carries the two
+# (3,) sums to the next step, whose t_k values they are. (Carrying the (3, n) sinusoids instead
+# cost XLA CPU two copies of them per step: with XLA's reduce for the sums either way the gust
+# loop ran 1.05x slower; with the sums written out as strided adds, 1.09x; ad-hoc A/B,
+# simulate_batch, N = 8,192, 1,000 steps, 2026-12-22.) Exact in real arithmetic, and off the definition by a few u A_i in floating point (u the unit roundoff),
 # below the |w t| u A_i that the rounding of the argument moves the definition itself by. Nothing
 # accumulates from step to step (each step's values come from t), so there is no anchor, no drift
 # and no conditional (tests/test_disturbance.py checks the bound, float32 and float64, against a
@@ -393,7 +396,7 @@ class Carry(NamedTuple):
     """Carried from step k to step k + 1 (sim-independent: not part of the ODE state)."""
 
     frame: Frame  # step k's frame
-    gust: tuple  # (S(t_k + dt),): the sinusoids A sin(w t + phi) at t_k + dt, (3, n), or ()
+    gust: tuple  # (H(t_k + dt),): sum_i S_i / (2 cos(delta_i)) at t_k + dt, (3,), or ()
     noise: tuple  # (J int32, (z_J, z_J+1, z_J+2) each (channels,)): the window of step k, or ()
 
 
@@ -444,9 +447,15 @@ def prepare(params, spec, dt: float):
     return Prep(gust_p, noise_p, pade_p)
 
 
+def _gust_sums(S, half_angle):
+    """(gust, H) from the sinusoids S (3, n) at one time: their sum per axis, and the sum of
+    S / (2 cos(delta)) (the half-angle terms, above), each by XLA's reduce over the n sinusoids."""
+    return jnp.sum(S, axis=-1), jnp.sum(S * half_angle, axis=-1)
+
+
 def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
-    """(Frame of step k, the sinusoids at t_k + dt, the noise window of step k). gust_in: the
-    sinusoids at t_k and their gust, from the previous step (computed from t_k when
+    """(Frame of step k, the gust sums at t_k + dt, the noise window of step k). gust_in: the
+    gust and H (below) at t_k, from the previous step (computed from t_k when
     anchor=True: the first step); noise_in: the window of step k - 1 (moved here to
     J = floor(t_k / noise_period))."""
     dtype = jnp.asarray(params.gust_omega).dtype
@@ -457,15 +466,16 @@ def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
         A, w, phi, half_angle = prep.gust
         if anchor:
             S0 = _sinusoids(A, w, phi, t)
-            g0 = _sum_last(S0)
-        else:  # the previous step's values at t_{k-1} + dt
-            S0, g0 = gust_in
+            g0, H0 = _gust_sums(S0, half_angle)
+        else:  # the previous step's sums at t_{k-1} + dt
+            g0, H0 = gust_in
         # written to memory once (integrate.stored): in a scan unrolled k times the first k - 1 steps'
         # sinusoids are no loop output, and XLA CPU inlined their sines into every (B, 3) fusion reading
         # them, in scalar code (RK4(unroll=2) with gusts ran 7x slower; at unroll=1 no fusion changes)
         S1 = stored(t, _sinusoids(A, w, phi, t + dt))
-        gust_rows = (g0, _sum_last((S0 + S1) * half_angle), _sum_last(S1))
-        gust_out = (S1,)
+        g1, H1 = _gust_sums(S1, half_angle)
+        gust_rows = (g0, H0 + H1, g1)
+        gust_out = (H1,)
     if prep.noise:
         period, fast = prep.noise
         J, W = noise_in
@@ -521,5 +531,5 @@ def advance(prep, carry, k, params, dt: float):
     if prep is None:
         return None, carry
     # the gust at t_{k+1} is this frame's at t_k + dt (the same sinusoids)
-    gust_in = carry.gust + (carry.frame.gust[2],) if carry.gust else ()
+    gust_in = (carry.frame.gust[2],) + carry.gust if carry.gust else ()
     return carry.frame, Carry(*_frame(prep, params, k + 1, dt, gust_in, carry.noise, anchor=False))
