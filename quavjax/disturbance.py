@@ -347,11 +347,12 @@ def _scaled_noise(z, params):
 # (3,) sums to the next step, whose t_k values they are. (Carrying the (3, n) sinusoids instead
 # cost XLA CPU two copies of them per step: with XLA's reduce for the sums either way the gust
 # loop ran 1.05x slower; with the sums written out as strided adds, 1.09x; ad-hoc A/B,
-# simulate_batch, N = 8,192, 1,000 steps, 2026-12-22.) Exact in real arithmetic, and off the definition by a few u A_i in floating point (u the unit roundoff),
-# below the |w t| u A_i that the rounding of the argument moves the definition itself by. Nothing
-# accumulates from step to step (each step's values come from t), so there is no anchor, no drift
-# and no conditional (tests/test_disturbance.py checks the bound, float32 and float64, against a
-# NumPy reference of the definition). It replaced phasors advanced by a rotation per step and
+# simulate_batch, N = 8,192, 1,000 steps, 2026-12-22.) Exact in real arithmetic, and off the
+# definition by a few u A_i in floating point (u the unit roundoff), below the |w t| u A_i that
+# the rounding of the argument moves the definition itself by. Nothing accumulates from step to
+# step (each step's values come from t), so there is no anchor, no drift and no conditional
+# (tests/test_disturbance.py checks the bound, float32 and float64, against a NumPy reference of
+# the definition). It replaced phasors advanced by a rotation per step and
 # re-anchored every 64 steps: the gust loop ran 1.19-1.37x faster on 2 devices, 1.67x on one
 # (ad-hoc A/B in one process, simulate_batch, N = 16,384, 2,000 steps, 2026-12-21).
 #
@@ -469,9 +470,10 @@ def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
             g0, H0 = _gust_sums(S0, half_angle)
         else:  # the previous step's sums at t_{k-1} + dt
             g0, H0 = gust_in
-        # written to memory once (integrate.stored): in a scan unrolled k times the first k - 1 steps'
-        # sinusoids are no loop output, and XLA CPU inlined their sines into every (B, 3) fusion reading
-        # them, in scalar code (RK4(unroll=2) with gusts ran 7x slower; at unroll=1 no fusion changes)
+        # written to memory once (integrate.stored): the sinusoids are no loop output (only their sums
+        # are carried), and where they were not (the first k - 1 steps of a scan unrolled k times) XLA
+        # CPU inlined their sines into every (B, 3) fusion reading them, in scalar code (RK4(unroll=2)
+        # with gusts ran 7x slower)
         S1 = stored(t, _sinusoids(A, w, phi, t + dt))
         g1, H1 = _gust_sums(S1, half_angle)
         gust_rows = (g0, H0 + H1, g1)
