@@ -471,9 +471,8 @@ def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
         else:  # the previous step's sums at t_{k-1} + dt
             g0, H0 = gust_in
         # written to memory once (integrate.stored): the sinusoids are no loop output (only their sums
-        # are carried), and where they were not (the first k - 1 steps of a scan unrolled k times) XLA
-        # CPU inlined their sines into every (B, 3) fusion reading them, in scalar code (RK4(unroll=2)
-        # with gusts ran 7x slower)
+        # are carried), and sinusoids that are none were inlined by XLA CPU into every (B, 3) fusion
+        # reading them, sines in scalar code (seen in a scan unrolled twice: 7x slower with gusts)
         S1 = stored(t, _sinusoids(A, w, phi, t + dt))
         g1, H1 = _gust_sums(S1, half_angle)
         gust_rows = (g0, H0 + H1, g1)
@@ -532,6 +531,6 @@ def advance(prep, carry, k, params, dt: float):
     index (int32)."""
     if prep is None:
         return None, carry
-    # the gust at t_{k+1} is this frame's at t_k + dt (the same sinusoids)
+    # the gust and H at t_{k+1} are this frame's at t_k + dt (the same sinusoids)
     gust_in = (carry.frame.gust[2],) + carry.gust if carry.gust else ()
     return carry.frame, Carry(*_frame(prep, params, k + 1, dt, gust_in, carry.noise, anchor=False))
