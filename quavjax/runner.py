@@ -70,7 +70,10 @@ class Runner:
       (the last chunk padded by repeating its last sample). Memory is bounded by it, not by N.
     block_size: samples per compiled block (each device runs its share of a chunk as a loop over
       blocks of this size); capped at N. Results are bitwise independent of chunk_size and of the
-      device count for a given block_size (and dtype, flags and machine).
+      device count for a given block_size (and dtype, flags and machine). With RK4 they were
+      also bitwise the same for every block_size measured (8 to 4,096: tests/test_disturbance.py,
+      benchmarks/block_size.py), so there it is a speed setting only; the shared-step dopri5
+      takes one step for the whole block, so its block_size is part of the answer.
     devices: None (all local devices), an int (the first n) or a list of devices; each chunk is
       split into one contiguous share per device, all run by the same single-device program.
     out_dir: stream each finished chunk atomically to out_dir/chunk_*.npz (each with the run key);

@@ -317,10 +317,11 @@ def _disturbed_batch(n):
 
 def test_disturbed_table_independent_of_chunks_and_block_mates():
     """simulate_batch on a disturbed batch: the same table bits for another chunk_size (same
-    block_size, as the engine guarantees) and for the samples in another order (other block
+    block_size, as the engine guarantees), for the samples in another order (other block
     mates: the window moves and the short-period fallback run only where some sample of the
-    block needs them, which must not change any other sample); another block_size agrees to
-    float32 rounding."""
+    block needs them, which must not change any other sample) and, RK4 being per sample, for
+    another block_size (each sample's arithmetic does not depend on how many share its block;
+    benchmarks/block_size.py checks the same at blocks of 1,024 to 4,096 on every model)."""
     n, bs = 40, 8
     pb = _disturbed_batch(n)
     kw = dict(t_final=0.3, dt=1e-3, reference=HOVER, progress=False, block_size=bs)
@@ -335,10 +336,7 @@ def test_disturbed_table_independent_of_chunks_and_block_mates():
     for k in metrics + ["status", "fail_step"]:
         np.testing.assert_array_equal(a.table[k], b.table[k], err_msg=k)
         np.testing.assert_array_equal(a.table[k][perm], c.table[k], err_msg=k)
-        if k in ("status", "fail_step"):
-            np.testing.assert_array_equal(a.table[k], d.table[k], err_msg=k)
-        else:
-            np.testing.assert_allclose(a.table[k], d.table[k], rtol=1e-4, atol=1e-6, err_msg=k)
+        np.testing.assert_array_equal(a.table[k], d.table[k], err_msg=k)
 
 
 def test_monte_carlo_loop_is_the_direct_definition_in_float64():
