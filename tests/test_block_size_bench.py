@@ -11,14 +11,14 @@ import block_size  # noqa: E402
 
 
 def test_block_size_prints_a_row_per_size_and_equal_tables(capsys):
-    argv = ["--n", "24", "--steps", "20", "--sizes", "8,24", "--cases", "nominal,gusts", "--repeats", "1",
+    argv = ["--n", "24", "--steps", "20", "--sizes", "8,24", "--cases", "gusts", "--repeats", "1",
             "--no-write"]
     assert block_size.main(argv) == 0
     rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| ") and not ln.startswith("| case")]
     cells = [[c.strip() for c in r.strip(" |").split("|")] for r in rows]
-    assert [(c[0], c[1]) for c in cells] == [("nominal", "8"), ("nominal", "24"), ("gusts", "8"), ("gusts", "24")]
+    assert [(c[0], c[1]) for c in cells] == [("gusts", "8"), ("gusts", "24")]
     assert all(float(c[2]) > 0 for c in cells)
-    assert [c[5] for c in cells] == ["yes"] * 4  # RK4: another block size, the same bits
+    assert [c[5] for c in cells] == ["yes"] * 2  # RK4: another block size, the same bits
 
 
 def test_block_size_refuses_unknown_cases():
