@@ -21,13 +21,10 @@ import argparse
 import os
 import statistics
 import sys
-import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 CASES = ("nominal", "gusts", "noise", "delay", "ideal_attitude", "full")
-MODEL_CASES = {"ideal_attitude": dict(model="ideal_attitude"),
-               "full": dict(model="full", reference={"kind": "hover", "point": [0.0, 0.0, 1.0]})}
 
 
 def main(argv=None):
@@ -57,6 +54,7 @@ def main(argv=None):
     import quavjax as q
     import _rounds
     from disturbed_speed import batches
+    from fusion_time import MODEL_CASES  # the attitude models' cases, as fusion_time.py runs them
 
     dt = 1e-3
     bts = batches(ns.n)
@@ -71,16 +69,7 @@ def main(argv=None):
         tables[setting] = {k: np.asarray(v) for k, v in r.table.items()}
         return {"counts": r.counts()}
 
-    first, walls = {}, {s: [] for s in settings}
-    for s in settings:
-        t0 = time.perf_counter()
-        run(s)
-        first[s] = time.perf_counter() - t0
-    for _ in range(ns.repeats):
-        for s in settings:
-            t0 = time.perf_counter()
-            run(s)
-            walls[s].append(time.perf_counter() - t0)
+    first, walls, _ = _rounds.interleaved(settings, run, ns.repeats)
 
     work = ns.n * ns.steps
     rows = {}
