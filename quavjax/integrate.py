@@ -125,16 +125,52 @@ class Dopri5Step(NamedTuple):
     dense: Any  # (r1, r2, r3, r4, r5) for dense_eval
 
 
-def dopri5_step(f, t, y, h, k1) -> Dopri5Step:
+def _combine(h, row, ks):
+    """h * sum_j row_j k_j over pytrees, the zero weights of the tableau left out."""
+    def one(*kk):
+        terms = [w * k for w, k in zip(row, kk) if w != 0.0]
+        acc = terms[0]
+        for term in terms[1:]:
+            acc = acc + term
+        return h * acc
+
+    return jax.tree.map(one, *ks)
+
+
+def dopri5_step(f, t, y, h, k1, *, loop=False) -> Dopri5Step:
     """One Dormand-Prince 5(4) step from (t, y) with k1 = f(t, y) (FSAL: 6 new evaluations).
     h may be an array broadcasting against the state leaves (one step per sample or shared).
 
-    Stages 2-6 run as a loop (lax.fori_loop over a stacked (7, ...) buffer of the k's), so the
-    compiled loop body holds one evaluation of f: XLA CPU compiles the six stages written out
-    into fusions that ran 2-4x slower per evaluation (measured, benchmarks/ and the notes).
-    Written out with each stage rate ``stored`` (as RK4's) they ran 0.72-0.90x the time of this
-    loop warm, but compiled 1.5x longer (the first dopri5 call, N = 64: intermediary 7.4 -> 11.0 s,
-    full model 34 -> 54 s; CI's differential test 303 -> 519 s): tried on 2026-12-21, not kept."""
+    The stages are written out, each stage rate ``stored`` (as RK4's): in the shared-step
+    kernel 0.67-0.78x the wall time of the loop below on the paper's loop, 0.59-0.85x on
+    ideal_attitude (in-process A/B rounds, simulate_batch, 2026-12-25), at 1.3-1.4x its compile
+    time. loop=True: stages 2-6 as a lax.fori_loop over a stacked (7, ...) buffer of the k's, so
+    the compiled step holds two evaluations of f instead of seven: for a rate too large to
+    compile seven times (the full model's: written out it compiled 1.6x longer and ran 1.3x
+    slower). The two differ by rounding only (benchmarks/stage_differential.py)."""
+    if loop:
+        return _dopri5_step_loop(f, t, y, h, k1)
+    ks = [k1]
+    for i in range(1, 6):
+        yi = jax.tree.map(jnp.add, y, _combine(h, _DP_A[i - 1], ks))
+        ks.append(stored(t, f(t + _DP_C[i - 1] * h, yi)))
+    y1 = jax.tree.map(jnp.add, y, _combine(h, _DP_B, ks))
+    k7 = stored(t, f(t + h, y1))
+    ks.append(k7)
+    return _finish(h, y, y1, k1, k7, _combine(h, _DP_E, ks), _combine(h, _DP_D, ks))
+
+
+def _finish(h, y, y1, k1, k7, err, r5) -> Dopri5Step:
+    """The step's output: its dense-output coefficients from y, y1, k1, k7 and r5."""
+    r2 = jax.tree.map(jnp.subtract, y1, y)
+    r3 = jax.tree.map(lambda a_, d: h * a_ - d, k1, r2)
+    r4 = jax.tree.map(lambda d, b, c_: d - h * b - c_, r2, k7, r3)
+    return Dopri5Step(y1, k7, err, (y, r2, r3, r4, r5))
+
+
+def _dopri5_step_loop(f, t, y, h, k1) -> Dopri5Step:
+    """dopri5_step(loop=True): stages 2-6 as a loop (lax.fori_loop over a stacked (7, ...)
+    buffer of the k's), so the compiled loop body holds one evaluation of f."""
     dtype = jax.tree.leaves(y)[0].dtype
     a = jnp.asarray(_A_FULL, dtype)
     c = jnp.asarray(_C_FULL, dtype)
@@ -152,12 +188,7 @@ def dopri5_step(f, t, y, h, k1) -> Dopri5Step:
     y1 = jax.tree.map(jnp.add, y, comb(a[6], K))
     k7 = f(t + h, y1)
     K = jax.tree.map(lambda Kk, kk: Kk.at[6].set(kk), K, k7)
-    err = comb(jnp.asarray(_DP_E, dtype), K)
-    r2 = jax.tree.map(jnp.subtract, y1, y)
-    r3 = jax.tree.map(lambda a_, d: h * a_ - d, k1, r2)
-    r4 = jax.tree.map(lambda d, b, c_: d - h * b - c_, r2, k7, r3)
-    r5 = comb(jnp.asarray(_DP_D, dtype), K)
-    return Dopri5Step(y1, k7, err, (y, r2, r3, r4, r5))
+    return _finish(h, y, y1, k1, k7, comb(jnp.asarray(_DP_E, dtype), K), comb(jnp.asarray(_DP_D, dtype), K))
 
 
 def dense_eval(dense, theta):

@@ -261,6 +261,7 @@ def _shared_step_block(params, extras, setup, blowup, rtol, atol, *, dt, n_steps
     dtype = jnp.result_type(params.kappa1)
     t_final = n_steps * dt
     B = params.kappa1.shape[0]
+    loop_stages = sim.plant_of(model).loop_stages
 
     def rate_one(p, t, y, stage=None):
         return sim.signals_and_rate(t, y, p, setup, model=model, law=law)
@@ -312,7 +313,7 @@ def _shared_step_block(params, extras, setup, blowup, rtol, atol, *, dt, n_steps
         t, h, y, k1, j, mc, status, fstep, n_acc, n_rej, was_rej, rec = c
         last = t_final - t <= h * (1.0 + 1e-6)  # this step reaches t_final (exactly)
         h = jnp.where(last, t_final - t, h)
-        st = dopri5_step(f, t, y, h, k1)
+        st = dopri5_step(f, t, y, h, k1, loop=loop_stages)
         live = status == STATUS_OK
         scale = jax.tree.map(lambda a, b: atol + rtol * jnp.maximum(jnp.abs(a), jnp.abs(b)), y, st.y1)
         err = _max_abs_each(jax.tree.map(lambda e, s: jnp.abs(e) / s, st.err, scale))

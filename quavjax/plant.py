@@ -83,6 +83,7 @@ class Intermediary:
 
     name: ClassVar[str] = "intermediary"
     attitude_states: ClassVar[bool] = False
+    loop_stages: ClassVar[bool] = False  # Dopri5's stages written out (integrate.dopri5_step)
 
     def realise(self, U, plant_x, params, att_noise=None, store=_as_is):
         """(accel (3,), thrust (), attitude (3,), d plant_x/dt) for a requested U (store: unused,
@@ -97,6 +98,7 @@ class IdealAttitude:
 
     name: ClassVar[str] = "ideal_attitude"
     attitude_states: ClassVar[bool] = False
+    loop_stages: ClassVar[bool] = False  # Dopri5's stages written out (integrate.dopri5_step)
 
     def realise(self, U, plant_x, params, att_noise=None, store=_as_is):
         att, up = shape_command(U, params)  # the angles: signals only (unused ones are not computed)

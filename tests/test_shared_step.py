@@ -23,23 +23,24 @@ def _exact(t):
     return expm(A * t) @ Y0
 
 
-def _run_fixed(n, theta=0.37):
+def _run_fixed(n, theta=0.37, loop=False):
     """n fixed DP5 steps over [0, 2] of y' = A y (float64): end error, max dense error at theta,
-    the first step's error estimate."""
+    the first step's error estimate. loop: dopri5_step's stage layout."""
     with jax.enable_x64(True):
         f = lambda t, y: jnp.asarray(A) @ y  # noqa: E731
         h, y, t = 2.0 / n, jnp.asarray(Y0), 0.0
         k1, dense_err, est0 = f(t, y), 0.0, None
         for _ in range(n):
-            st = dopri5_step(f, t, y, h, k1)
+            st = dopri5_step(f, t, y, h, k1, loop=loop)
             est0 = float(np.max(np.abs(np.asarray(st.err)))) if est0 is None else est0
             dense_err = max(dense_err, float(np.max(np.abs(np.asarray(dense_eval(st.dense, theta)) - _exact(t + theta * h)))))
             y, k1, t = st.y1, st.k7, t + h
         return float(np.max(np.abs(np.asarray(y) - _exact(2.0)))), dense_err, est0
 
 
-def test_dopri5_orders_against_the_matrix_exponential():
-    e = [_run_fixed(n) for n in (10, 20, 40)]
+@pytest.mark.parametrize("loop", [False, True])
+def test_dopri5_orders_against_the_matrix_exponential(loop):
+    e = [_run_fixed(n, loop=loop) for n in (10, 20, 40)]
     for a, b in zip(e, e[1:]):
         assert 25 < a[0] / b[0] < 45  # 5th-order solution: error / 32 per halving
         assert 22 < a[1] / b[1] < 45  # 4th-order dense output: local error O(h^5)
@@ -47,9 +48,26 @@ def test_dopri5_orders_against_the_matrix_exponential():
     # and the values at theta = 0 and 1 are the step's ends
     with jax.enable_x64(True):
         f = lambda t, y: jnp.asarray(A) @ y  # noqa: E731
-        st = dopri5_step(f, 0.0, jnp.asarray(Y0), 0.1, f(0.0, jnp.asarray(Y0)))
+        st = dopri5_step(f, 0.0, jnp.asarray(Y0), 0.1, f(0.0, jnp.asarray(Y0)), loop=loop)
         np.testing.assert_allclose(dense_eval(st.dense, 0.0), Y0, atol=1e-15)
         np.testing.assert_allclose(dense_eval(st.dense, 1.0), st.y1, atol=1e-15)
+
+
+def test_dopri5_stage_layouts_agree_to_rounding():
+    """The written-out stages and the stage loop are one method: every output of a step of a
+    nonlinear pytree ODE within float64 rounding of the other's (not bitwise: FMA contraction
+    and summation order differ)."""
+    def f(t, y):
+        return {"a": jnp.sin(y["b"]) * y["a"] + t, "b": -y["a"] ** 2 + jnp.cos(3.0 * t) * y["b"]}
+
+    with jax.enable_x64(True):
+        y = {"a": jnp.asarray([0.3, -1.2, 2.0]), "b": jnp.asarray([1.0, 0.5, -0.7])}
+        k1 = f(0.2, y)
+        out, ref = (dopri5_step(f, 0.2, y, 0.05, k1, loop=loop) for loop in (False, True))
+        for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-15)
+        # and the step is a step: y1 moved by about h f(y)
+        assert float(jnp.max(jnp.abs(out.y1["a"] - y["a"]))) > 1e-3
 
 
 AD = dict(KW, integrator="dopri5", rtol=1e-7, atol=1e-9)
@@ -151,3 +169,20 @@ def test_shared_step_with_gusts_and_delay_noise_refused():
     cols["noise_p"] = np.full((n, 3), 0.01)
     with pytest.raises(ValueError, match="sensor noise"):
         mc.simulate_batch(Params(**cols), **{**kw, "integrator": "dopri5"})
+
+
+def test_stage_differential_passes_the_written_out_stages_and_catches_a_wrong_one():
+    """benchmarks/stage_differential.py on one float32 row: the written-out stages are within
+    rounding of the stage loop; with the weight b3 1 % off in the written-out stages only (weights
+    that no longer sum to 1) the same row fails. Each run in a subprocess (no compiled program shared)."""
+    import pathlib
+    import subprocess
+    import sys
+
+    bench = str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks")
+    code = ("import sys; sys.path.insert(0, %r); import quavjax.integrate as I; I._DP_B = I._DP_B[:2] + (I._DP_B[2] * %r,) + I._DP_B[3:]; "
+            "import stage_differential as S; sys.exit(S.main(['--full', '--only', 'intermediary-scalar-dopri5-none-float32', '--n', '16', '--t-final', '1.0']))")
+    for scale, rc in ((1.0, 0), (1.01, 1)):
+        r = subprocess.run([sys.executable, "-c", code % (bench, scale)], capture_output=True, text=True, timeout=300)
+        assert r.returncode == rc, (scale, r.stdout[-1500:], r.stderr[-1500:])
+        assert "1 configurations with dopri5" in r.stdout
