@@ -84,7 +84,7 @@ class Full:
 
     name: ClassVar[str] = "full"
     attitude_states: ClassVar[bool] = True
-    # a rate too large to compile Dopri5's seven stages written out: they run as a loop
+    # a rate too large to compile Dopri5's six new stages written out: they run as a loop
     loop_stages: ClassVar[bool] = True  # (integrate.dopri5_step)
 
     def realise(self, U, plant_x, params, att_noise=None, store=plant._as_is):

@@ -145,8 +145,8 @@ def dopri5_step(f, t, y, h, k1, *, loop=False) -> Dopri5Step:
     kernel 0.67-0.78x the wall time of the loop below on the paper's loop, 0.59-0.85x on
     ideal_attitude (in-process A/B rounds, simulate_batch, 2026-12-25), at 1.3-1.4x its compile
     time. loop=True: stages 2-6 as a lax.fori_loop over a stacked (7, ...) buffer of the k's, so
-    the compiled step holds two evaluations of f instead of seven: for a rate too large to
-    compile seven times (the full model's: written out it compiled 1.6x longer and ran 1.3x
+    the compiled step holds two evaluations of f instead of six: for a rate too large to
+    compile six times (the full model's: written out it compiled 1.6x longer and ran 1.3x
     slower). The two differ by rounding only (benchmarks/stage_differential.py)."""
     if loop:
         return _dopri5_step_loop(f, t, y, h, k1)
