@@ -1,26 +1,61 @@
-"""Differential test of the delay sensor's layout: the (2,2) Pade states and the measurement kept
-as pairs (p (3,), v (3,)) (disturbance.Sensor, disturbance._pade) against the same equations on
-one concatenated (6,) vector sliced back into p and v (the layout before, held here as the
-reference): no answer may change beyond rounding.
+"""Differential tests of the delay sensor's code: the (2,2) Pade states and the measurement as
+quavjax computes them (disturbance.Sensor, disturbance._pade: pairs (p (3,), v (3,)), the delayed
+measurement y = u - delay dx with no select) against a reference formula run in the same process:
+no answer may change beyond rounding.
 
     python benchmarks/sensor_differential.py               # the covering and CI rows with a delay
     python benchmarks/sensor_differential.py --full        # every configuration with a delay
-    python benchmarks/sensor_differential.py --only dopri5 --json out.json
+    python benchmarks/sensor_differential.py --reference concatenated --only dopri5 --json out.json
 
-The arithmetic per channel is the same; what the layout changes is XLA's fusion on the CPU (no
-(B, 6) concatenation and slices in the time loop), and so, possibly, the rounding of the code
-around it. Batches, tolerances and rounding envelope as benchmarks/differential.py's, scored by
-basis_differential.compare, both runs in this one process (the reference run gets the
-concatenated layout).
+--reference select (the default): the same pairs with y = where(delay > 0, u - delay dx, u), the
+formula before 2026-12-25. Exact in real and in floating-point arithmetic alike (at delay = 0 the
+gains are 0, dx stays 0 and u - 0 * 0 = u); what the select changed is XLA's fusion on the CPU.
+--reference concatenated: the same equations on one concatenated (6,) vector sliced back into p
+and v, with the select (the layout before 2026-12-21).
+The arithmetic per channel is the same either way; what changes is XLA's fusion on the CPU, and
+so, possibly, the rounding of the code around it. Batches, tolerances and rounding envelope as
+benchmarks/differential.py's, scored by basis_differential.compare, both runs in this one process.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _swap(init_sensor, pade):
+    """A context manager: disturbance.init_sensor and _pade replaced by these two."""
+    from quavjax import disturbance as D
+
+    @contextlib.contextmanager
+    def swap():
+        saved = D.init_sensor, D._pade
+        D.init_sensor, D._pade = init_sensor, pade
+        try:
+            yield
+        finally:
+            D.init_sensor, D._pade = saved
+
+    return swap()
+
+
+def select():
+    """A context manager: the delayed measurement through a select, as before 2026-12-25."""
+    import jax.numpy as jnp
+
+    from quavjax import disturbance as D
+
+    def pade(u, s, delay, gains=None):
+        a, b = D._pade_gains(delay) if gains is None else gains
+        ddx = tuple(a * (ui - xi) - b * dxi for ui, xi, dxi in zip(u, s.x, s.dx))
+        y = tuple(jnp.where(delay > 0, ui - delay * dxi, ui) for ui, dxi in zip(u, s.dx))
+        return y, D.Sensor(s.dx, ddx)
+
+    return _swap(D.init_sensor, pade)
 
 
 def concatenated():
@@ -40,24 +75,22 @@ def concatenated():
         y = jnp.where(delay > 0, u - delay * s.dx, u)
         return (y[:3], y[3:]), D.Sensor(s.dx, ddx)
 
-    @contextlib.contextmanager
-    def swap():
-        saved = D.init_sensor, D._pade
-        D.init_sensor, D._pade = init_sensor, pade
-        try:
-            yield
-        finally:
-            D.init_sensor, D._pade = saved
+    return _swap(init_sensor, pade)
 
-    return swap()
+
+REFERENCES = {"select": select, "concatenated": concatenated}
 
 
 def main(argv=None):
     sys.path.insert(0, HERE)
     import basis_differential as B
 
-    compare = B.swapped(concatenated, ("pairs", "concatenated"))
-    return B.cli(argv, __doc__, lambda configs: [c for c in configs if c["disturbance"] == "delay"], compare,
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("--reference", choices=sorted(REFERENCES), default="select")
+    ns, rest = ap.parse_known_args(argv)
+    print(f"reference: {ns.reference}", flush=True)
+    compare = B.swapped(REFERENCES[ns.reference], ("quavjax", ns.reference))
+    return B.cli(rest, __doc__, lambda configs: [c for c in configs if c["disturbance"] == "delay"], compare,
                  what="configurations with a measurement delay")
 
 

@@ -294,7 +294,11 @@ def _pade(u, s: Sensor, delay, gains=None):
     gains: _pade_gains(delay) when the caller has them (computed once per run)."""
     a, b = _pade_gains(delay) if gains is None else gains
     ddx = tuple(a * (ui - xi) - b * dxi for ui, xi, dxi in zip(u, s.x, s.dx))
-    y = tuple(jnp.where(delay > 0, ui - delay * dxi, ui) for ui, dxi in zip(u, s.dx))
+    # y = u exactly when delay = 0 without a select: the gains are 0 there, so dx stays 0 and
+    # u - 0 * 0 = u (tests/test_disturbance.py: delay compiled in and zero is bit-identical). The
+    # select jnp.where(delay > 0, ..., u) cost XLA CPU 1.2x the delayed loop's wall time (ad-hoc
+    # in-process A/B, simulate_batch N = 16,384, 2,000 steps, 2026-12-25; benchmarks/sensor_differential.py)
+    y = tuple(ui - delay * dxi for ui, dxi in zip(u, s.dx))
     return y, Sensor(s.dx, ddx)
 
 

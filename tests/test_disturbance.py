@@ -372,10 +372,12 @@ def test_gust_differential_passes_the_fast_path_and_catches_a_wrong_sine():
         assert "1 configurations with gusts" in r.stdout
 
 
-def test_sensor_differential_pairs_against_the_concatenated_layout():
-    """benchmarks/sensor_differential.py on one row: the delay sensor kept as (p, v) pairs gives
-    the table of the same equations on one concatenated (6,) vector (within rounding; this row
-    was bitwise equal when the layout changed). In a subprocess (no compiled program shared)."""
+def test_sensor_differential_against_the_select():
+    """benchmarks/sensor_differential.py on one row: the delayed measurement as computed now
+    (u - delay dx, no select) gives the table of the formula before (a select on delay > 0: its
+    default --reference; within rounding, and this row was bitwise equal when it changed; the
+    concatenated layout before it is --reference concatenated). In a subprocess (no compiled
+    program shared)."""
     import pathlib
     import subprocess
     import sys
