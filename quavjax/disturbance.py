@@ -454,8 +454,21 @@ def prepare(params, spec, dt: float):
 
 def _gust_sums(S, half_angle):
     """(gust, H) from the sinusoids S (3, n) at one time: their sum per axis, and the sum of
-    S / (2 cos(delta)) (the half-angle terms, above), each by XLA's reduce over the n sinusoids."""
-    return jnp.sum(S, axis=-1), jnp.sum(S * half_angle, axis=-1)
+    S / (2 cos(delta)) (the half-angle terms, above). On the CPU each as a product with a vector of
+    ones (under vmap one matrix-vector product over the block): XLA CPU's reduce over the n = 8
+    sinusoids of a (B, 3, 8) block cost about as much as their 24 sines (fusion_time.py), and the
+    product ran the gust loop in 0.95x the wall time (ad-hoc in-process A/B, simulate_batch, N =
+    16,384, 2,000 steps, 8 rounds, 2026-12-25; benchmarks/gust_differential.py: within rounding);
+    elsewhere XLA's reduce."""
+
+    def cpu(S, half_angle):
+        ones = jnp.ones(S.shape[-1], S.dtype)
+        return S @ ones, (S * half_angle) @ ones
+
+    def other(S, half_angle):
+        return jnp.sum(S, axis=-1), jnp.sum(S * half_angle, axis=-1)
+
+    return jax.lax.platform_dependent(S, half_angle, cpu=cpu, default=other)
 
 
 def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
