@@ -49,11 +49,11 @@ def select():
 
     from quavjax import disturbance as D
 
-    def pade(u, s, delay, gains=None):
-        a, b = D._pade_gains(delay) if gains is None else gains
-        ddx = tuple(a * (ui - xi) - b * dxi for ui, xi, dxi in zip(u, s.x, s.dx))
-        y = tuple(jnp.where(delay > 0, ui - delay * dxi, ui) for ui, dxi in zip(u, s.dx))
-        return y, D.Sensor(s.dx, ddx)
+    pade_now = D._pade  # quavjax's own, saved before the swap
+
+    def pade(u, s, delay, gains=None):  # y = where(delay > 0, u - delay dx, u), the rates as quavjax's
+        y, ds = pade_now(u, s, delay, gains)
+        return tuple(jnp.where(delay > 0, yi, ui) for yi, ui in zip(y, u)), ds
 
     return _swap(D.init_sensor, pade)
 
