@@ -28,7 +28,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 @contextlib.contextmanager
-def definition_gusts():
+def definitions():
     """The disturbances from their definitions at every stage, with jnp.sin."""
     import jax.numpy as jnp
 
@@ -47,7 +47,7 @@ def main(argv=None):
     sys.path.insert(0, HERE)
     import basis_differential as B
 
-    compare = B.swapped(definition_gusts, ("fast", "definition"))
+    compare = B.swapped(definitions, ("fast", "definition"))
     return B.cli(argv, __doc__, lambda configs: [c for c in configs if c["disturbance"] == "gusts"], compare,
                  what="configurations with gusts")
 

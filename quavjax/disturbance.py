@@ -325,8 +325,28 @@ def measure(t, p, v, sensor, params, spec: Spec, *, attitude: bool = False, stag
 
 def _scaled_noise(z, params):
     """The measurement noise from unit noise z: (on p (3), on v (3), on [eta1, Omega] (6) or ())."""
-    att = jnp.concatenate([params.noise_att * z[6:9], params.noise_rate * z[9:12]]) if z.shape[-1] == 12 else ()
-    return params.noise_p * z[0:3], params.noise_v * z[3:6], att
+    return _stacked(_scaled_channels(_split(z), params))
+
+
+def _split(z):
+    """The channels of a (channels,) noise vector as a tuple of scalars (under vmap, (B,) arrays)."""
+    return tuple(z[c] for c in range(z.shape[-1]))
+
+
+def _stacked(parts):
+    """The parts of _scaled_channels as vectors: (3,), (3,), (6,) or ()."""
+    return tuple(jnp.stack(x) if x else () for x in parts)
+
+
+def _scaled_channels(z, params):
+    """_scaled_noise of unit noise given as channel scalars z (a tuple): (on p, on v, on [eta1, Omega]
+    or ()), each a tuple of scalars."""
+
+    def part(scale, lo):
+        return tuple(scale[c] * z[lo + c] for c in range(3))
+
+    att = part(params.noise_att, 6) + part(params.noise_rate, 9) if len(z) == 12 else ()
+    return part(params.noise_p, 0), part(params.noise_v, 3), att
 
 
 # --- the time loop's fast path: per-run constants, a carry between steps, one frame per step ----
@@ -371,7 +391,14 @@ def _scaled_noise(z, params):
 # ``unit_noise``, the same arithmetic. That needs noise_period >= dt (then j <= J + 1, or J + 2
 # by rounding right at an instant, where the weight of the sample beyond the window is a
 # rounding error); a sample with a shorter period gets its stage values from ``unit_noise``
-# itself (computed only at the steps where its block holds such a sample).
+# itself (computed only at the steps where its block holds such a sample). The window, the rows and
+# their scaling are kept channel by channel, a tuple of scalars (under vmap, (B,) arrays), and
+# stacked into (3,) vectors only where a stage reads them: as (channels,) vectors (under vmap
+# (B, 6) arrays, a sample per row) the noisy loop ran 1.10-1.14x slower on XLA CPU (ad-hoc
+# in-process A/B, simulate_batch, N = 16,384, 2,000 steps, 4 rounds, 2026-12-25). The arithmetic per
+# channel is the same; XLA compiles it a little differently (the frames moved by up to 1 ulp), and
+# benchmarks/noise_differential.py finds every configuration with noise within rounding of the
+# definition at every stage.
 
 class Prep(NamedTuple):
     """Per-run constants of the fast path (() where the part is off)."""
@@ -385,7 +412,8 @@ class Frame(NamedTuple):
     """One step's disturbance: values at t_k, t_k + dt/2, t_k + dt (rows 0, 1, 2)."""
 
     gust: tuple  # three (3,): the gust at each time, or ()
-    noise: tuple  # three (noise on p, on v, on the attitude sensors or ()) (_scaled_noise), or ()
+    noise: tuple  # three (noise on p, on v, on the attitude sensors or ()), each a tuple of channel scalars
+    #               (_scaled_channels; stage() stacks them into _scaled_noise's vectors), or ()
     pade: tuple  # the Pade gains, or ()
 
 
@@ -402,7 +430,7 @@ class Carry(NamedTuple):
 
     frame: Frame  # step k's frame
     gust: tuple  # (H(t_k + dt),): sum_i S_i / (2 cos(delta_i)) at t_k + dt, (3,), or ()
-    noise: tuple  # (J int32, (z_J, z_J+1, z_J+2) each (channels,)): the window of step k, or ()
+    noise: tuple  # (J int32, (z_J, z_J+1, z_J+2) each a tuple of channel scalars): the window of step k, or ()
 
 
 STAGE_ROWS = (0, 1, 1, 2)  # RK4's stages k1..k4 are at t_k, t_k + dt/2, t_k + dt/2, t_k + dt
@@ -413,7 +441,8 @@ def stage(frame, i: int):
     if frame is None:
         return None
     r = STAGE_ROWS[i]
-    return Stage(*(x[r] if x else () for x in (frame.gust, frame.noise)), frame.pade)
+    noise = _stacked(frame.noise[r]) if frame.noise else ()
+    return Stage(frame.gust[r] if frame.gust else (), noise, frame.pade)
 
 
 def later_stages(f, frame):
@@ -497,13 +526,13 @@ def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
     if prep.noise:
         period, fast = prep.noise
         J, W = noise_in
-        channels = W[0].shape[-1]
+        channels = len(W[0])
         j0 = jnp.floor(t / period).astype(jnp.int32)
 
         def move(st):  # the window one sensor instant on (or a jump): one new sample
             _, base, win = st
             base = jnp.maximum(base + 1, j0 - 2)
-            new = normals(params.dist_seed, STREAM_NOISE, base + 2, channels, dtype)
+            new = _split(normals(params.dist_seed, STREAM_NOISE, base + 2, channels, dtype))
             return (fast & (base < j0), base, (win[1], win[2], new))
 
         _, J, W = jax.lax.while_loop(lambda st: st[0], move, (fast & (J < j0), J, W))
@@ -515,17 +544,17 @@ def _frame(prep, params, k, dt, gust_in, noise_in, *, anchor: bool):
             i = j.astype(jnp.int32) - J  # 0 or 1; 2 only by rounding at a sensor instant
             up = i >= 1
             f = jnp.where(i >= 2, f + 1.0, f)
-            return (1.0 - f) * jnp.where(up, W[1], W[0]) + f * jnp.where(up, W[2], W[1])
+            return tuple((1.0 - f) * jnp.where(up, b, a) + f * jnp.where(up, c, b) for a, b, c in zip(*W))
 
         def direct(st):  # noise_period < dt: unit_noise itself
             # the times pass through the loop's flag: loop-invariant, XLA would hoist this out of
             # the loop and compute it at every step
             ts = [jnp.where(st[0], tt, t) for tt in times]
-            return (jnp.zeros_like(st[0]), tuple(unit_noise(tt, params, channels) for tt in ts))
+            return (jnp.zeros_like(st[0]), tuple(_split(unit_noise(tt, params, channels)) for tt in ts))
 
         rows = tuple(from_window(tt) for tt in times)
         _, rows = jax.lax.while_loop(lambda st: st[0], direct, (~fast, rows))
-        noise_rows = tuple(_scaled_noise(z, params) for z in rows)
+        noise_rows = tuple(_scaled_channels(z, params) for z in rows)
         noise_out = (J, W)
     return Frame(gust_rows, noise_rows, prep.pade), gust_out, noise_out
 
@@ -539,7 +568,8 @@ def init_carry(prep, params, k, dt: float, *, model: str = "intermediary"):
     noise_in = ()
     if prep.noise:
         J = jnp.floor(jnp.asarray(k).astype(dtype) * dt / prep.noise[0]).astype(jnp.int32)
-        noise_in = (J, tuple(normals(params.dist_seed, STREAM_NOISE, J + i, _channels(model), dtype) for i in range(3)))
+        noise_in = (J, tuple(_split(normals(params.dist_seed, STREAM_NOISE, J + i, _channels(model), dtype))
+                             for i in range(3)))
     return Carry(*_frame(prep, params, k, dt, (), noise_in, anchor=True))
 
 

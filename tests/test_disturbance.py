@@ -210,7 +210,8 @@ def _ref_unit_noise(t, seed, period, channels):
 
 def _fast_frames(pb, dt, n_steps, model="intermediary"):
     """The frames of steps 0..n_steps-1 as the Monte Carlo loop makes them: per-run constants,
-    the carry, one advance per step (vmap over the batch, the step index unbatched)."""
+    the carry, one advance per step (vmap over the batch, the step index unbatched); the noise
+    rows stacked from their channel scalars as the stages read them."""
     spec = D.Spec()
 
     def one(p):
@@ -219,7 +220,7 @@ def _fast_frames(pb, dt, n_steps, model="intermediary"):
 
         def body(c, k):
             fr, c = D.advance(prep, c, k, p, dt)
-            return c, fr
+            return c, fr._replace(noise=tuple(D._stacked(row) for row in fr.noise))  # rows as vectors
 
         return jax.lax.scan(body, c0, jnp.arange(n_steps, dtype=jnp.int32))[1]
 
@@ -370,6 +371,27 @@ def test_gust_differential_passes_the_fast_path_and_catches_a_wrong_sine():
         r = subprocess.run([sys.executable, "-c", code % (bench, c0)], capture_output=True, text=True, timeout=300)
         assert r.returncode == rc, (c0, r.stdout[-1500:], r.stderr[-1500:])
         assert "1 configurations with gusts" in r.stdout
+
+
+def test_noise_differential_passes_the_fast_path_and_catches_a_wrong_noise():
+    """benchmarks/noise_differential.py on one float32 row: the fast path (the window carried and
+    interpolated channel by channel) is within rounding of the definition at every stage; with the
+    fast path's noise on p 1.5x too large (a stage reading a wrong row of the frame would be off by
+    as much) the same row fails. Each run in a subprocess of its own (no compiled program shared)."""
+    import pathlib
+    import subprocess
+    import sys
+
+    bench = str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks")
+    wrong = ("import quavjax.disturbance as D; s0 = D.stage; "
+             "D.stage = lambda fr, i: (lambda st: st if st is None or not st.noise else "
+             "st._replace(noise=(1.5 * st.noise[0],) + st.noise[1:]))(s0(fr, i)); ")
+    for patch, rc in (("", 0), (wrong, 1)):
+        code = (f"import sys; sys.path.insert(0, {bench!r}); {patch}import noise_differential as N; "
+                "sys.exit(N.main(['--full', '--only', 'intermediary-scalar-rk4-noise-float32']))")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        assert r.returncode == rc, (patch, r.stdout[-1500:], r.stderr[-1500:])
+        assert "1 configurations with sensor noise" in r.stdout
 
 
 def test_sensor_differential_against_the_select():
