@@ -394,8 +394,9 @@ def _scaled_channels(z, params):
 # itself (computed only at the steps where its block holds such a sample). The window, the rows and
 # their scaling are kept channel by channel, a tuple of scalars (under vmap, (B,) arrays), and
 # stacked into (3,) vectors only where a stage reads them: as (channels,) vectors (under vmap
-# (B, 6) arrays, a sample per row) the noisy loop ran 1.03-1.14x slower on XLA CPU (two ad-hoc
-# in-process A/Bs, simulate_batch, N = 16,384, 2,000 steps, 4-5 rounds, 2026-12-25). The arithmetic per
+# (B, 6) arrays, a sample per row) the noisy loop ran 1.03-1.14x slower on XLA CPU (three ad-hoc
+# in-process A/Bs, simulate_batch, N = 16,384, 2,000 steps, 4-10 rounds, 2026-12-25; the 10-round one
+# 1.04x min, 1.06x median). The arithmetic per
 # channel is the same; XLA compiles it a little differently (the frames moved by up to 1 ulp), and
 # benchmarks/noise_differential.py finds every configuration with noise within rounding of the
 # definition at every stage.
