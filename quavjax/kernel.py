@@ -7,7 +7,7 @@ signals), ``health`` (the status code after a step: ok / diverged past blowup / 
 
 - fixed-step RK4, ``_one_sample``: one sample, the scan of ``_make_body`` (the RK4 step of
   ``sim.signals_and_rate``, optionally Kahan-compensated, the disturbance frames of
-  quavjax.disturbance, a frozen state after a failure), metrics reduced in the carry, and
+  quavjax.disturbance, optionally a frozen state after a failure), metrics reduced in the carry, and
   optionally records of (signals, state) every ``every`` steps from the same pass;
 - shared-step Dormand-Prince 5(4), ``_shared_step_block``: one adaptive step size per block of
   samples (so a block, not a sample, is its unit), the grid states from the dense output.
@@ -396,9 +396,14 @@ def block_fn(*, integrator, dt, n_steps, model, law, metrics, compensated=False,
         return adaptive
     if integrator != "rk4":
         raise ValueError(f"integrator must be one of 'rk4', 'dopri5'; got {integrator!r}")
+    # freeze=False: a failed sample's state is not held at its last good value. Nothing of the
+    # block's output reads it (its metric updates stop at the failure, its trace records are NaN
+    # from fail_step on), and the hold cost a select per state leaf per step (README "Speed";
+    # benchmarks/answers_diff.py: 692 of 692 columns bitwise the same). The analyses' objective
+    # keeps the hold: its reverse mode would meet a diverged state's NaN under the metrics' where.
     fn = functools.partial(
         _one_sample, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
-        compensated=compensated, unroll=unroll, every=every, record=record,
+        compensated=compensated, unroll=unroll, every=every, record=record, freeze=False,
     )
     return lambda p, ex, setup, blowup, tol: jax.vmap(fn, in_axes=(0, 0, None, None))(p, ex, setup, blowup)
 

@@ -15,8 +15,9 @@ Per sample (quavjax/kernel.py, ``_one_sample``: the loop simulate runs too), the
 holds (k, y, Kahan term, metric carries, status, fail step, the
 disturbance carry of quavjax.disturbance's fast path: () when no disturbance is on). In step
 k the RK4 first stage evaluates ``sim.signals_and_rate(t_k, y_k)``; the same Signals feed the
-metrics (no second evaluation). After a failure the sample's state is frozen at its last good
-value and its metric updates stop, so NaN or inf never enters a metric carry.
+metrics (no second evaluation). After a failure the sample's metric updates stop, so NaN or inf
+never enters a metric carry; its state is not held (nothing reads it: its trace records are NaN
+from the fail step on).
 status: 0 ok, 1 diverged (some |state component| > blowup), 2 non-finite (state or signals),
 3 unfinished (integrator="dopri5" only: the block ran out of max_steps);
 fail_step: the step index k whose state failed (-1 if none).
@@ -481,7 +482,7 @@ def _trace_part(idx, rows_inputs, chunk, block, n, table, *, static, every, dev_
                     same[j] = False
         del out, rec
     ks = np.arange(n_rec) * every
-    after = (status[:, None] != 0) & (ks[None, :] >= fstep[:, None])  # frozen after a failure: NaN
+    after = (status[:, None] != 0) & (ks[None, :] >= fstep[:, None])  # from the fail step on: NaN
     for k, v in recs.items():
         mask = after.reshape(after.shape + (1,) * (v.ndim - 2))
         recs[k] = np.where(mask, np.nan, v).astype(v.dtype)
