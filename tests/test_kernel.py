@@ -67,6 +67,31 @@ def test_simulate_flags_a_failed_run_as_the_table_does():
     assert np.all(np.isnan(np.asarray(tr.p)[steps >= fs])) and np.all(np.isnan(np.asarray(tr.L2)[steps >= fs]))
 
 
+def test_a_failed_sample_state_runs_on_but_its_metrics_stop_at_the_failure():
+    """The table pass does not hold a failed sample's state (kernel.block_fn): after the failure
+    it runs on to inf / NaN, so its metrics must stop there. The overflowing sample's maxima are
+    the maxima of simulate's states before its fail step, and its block mate (the paper's loop)
+    is the row it is alone."""
+    bad = paper_params().replace(K=(-900.0, -900.0, -900.0))  # outside RANGES: the kernel directly
+    both = jax.tree.map(lambda a, b: np.stack([a, b]), bad.as_arrays(), paper_params().as_arrays())
+    n_steps = 200
+    kw = dict(t_final=n_steps * DT, dt=DT, blowup=float("inf"), progress=False, devices=1, block_size=8,
+              metrics=["max_e1", "max_L2", "rms_e1"])
+    res = mc.simulate_batch(both, **kw)
+    alone = mc.simulate_batch(broadcast_batch(paper_params(), 1), **kw)
+    assert int(res.table["status"][0]) == 2 and int(res.table["status"][1]) == 0
+    fs = int(res.table["fail_step"][0])
+    tr = kernel._simulate(bad.as_arrays(), make_setup(), dt=DT, n_steps=n_steps, save_every=1,
+                          model="intermediary", law="scalar", compensated=False)
+    e = np.linalg.norm(np.asarray(tr.e1, np.float64)[:fs], axis=1)
+    row = res.row(0)
+    assert np.isfinite(row["max_e1"]) and row["max_e1"] == pytest.approx(e.max(), rel=1e-5)
+    assert row["max_L2"] == pytest.approx(float(np.max(np.asarray(tr.L2)[:fs])), rel=1e-5)
+    assert np.isfinite(row["rms_e1"])
+    for k in ("max_e1", "max_L2", "rms_e1"):
+        assert res.table[k][1] == alone.table[k][0], k
+
+
 @pytest.mark.parametrize("model,unrolls", [("intermediary", (2, 4)), ("full", (3,))])
 def test_the_scan_unroll_changes_no_bit(model, unrolls):
     """RK4(unroll=k) is a speed setting: simulate and simulate_batch give the same bits at any k."""
