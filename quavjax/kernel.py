@@ -399,8 +399,9 @@ def block_fn(*, integrator, dt, n_steps, model, law, metrics, compensated=False,
     # freeze=False: a failed sample's state is not held at its last good value. Nothing of the
     # block's output reads it (its metric updates stop at the failure, its trace records are NaN
     # from fail_step on), and the hold cost a select per state leaf per step (README "Speed";
-    # benchmarks/answers_diff.py: 692 of 692 columns bitwise the same). The analyses' objective
-    # keeps the hold: its reverse mode would meet a diverged state's NaN under the metrics' where.
+    # benchmarks/answers_diff.py: 692 of 692 columns bitwise the same, float32 and float64). The
+    # analyses' objective was left with the hold (not measured): its reverse mode differentiates
+    # through the metrics' where, which a diverged state's NaN would reach.
     fn = functools.partial(
         _one_sample, dt=dt, n_steps=n_steps, model=model, law=law, metrics=metrics,
         compensated=compensated, unroll=unroll, every=every, record=record, freeze=False,
